@@ -1,0 +1,32 @@
+# The intphys pipeline. Every hyperparameter lives in params.yaml; cmd passes paths only.
+# DVC does not follow imports: each stage lists the intphys modules it imports.
+vars:
+  - scene_names: [FluidPour, FluidCubeShake, GranularPush]
+
+stages:
+  simulate:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/simulate.py --scene ${item} --params params.yaml
+        --out data/sim/${item}.zarr --metrics metrics/simulate/${item}.json
+      deps:
+        - stages/simulate.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/io
+        - intphys/sim
+      params:
+        - scale
+        - seed
+        - scales
+        - units
+        - split
+        - scenes.${item}
+        - simulate
+      outs:
+        - data/sim/${item}.zarr
+      metrics:
+        - metrics/simulate/${item}.json:
+            cache: false

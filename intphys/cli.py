@@ -1,0 +1,44 @@
+"""Helpers shared by the stage entry points in ``stages/``."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from intphys.config import ConfigError, Params, load_params
+
+
+def setup_logging() -> None:
+    logging.basicConfig(level=os.environ.get("INTPHYS_LOG", "INFO"), format="%(levelname)s %(name)s: %(message)s")
+
+
+def load_or_exit(path: str | Path) -> Params:
+    """Load params; on a bad file print the error and exit 2 before any work."""
+    try:
+        return load_params(path)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def interrupt_on_sigterm() -> None:
+    """Make SIGTERM unwind like Ctrl-C, so atomic writers clean up after themselves."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write JSON atomically, keys sorted, so reruns give identical bytes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)

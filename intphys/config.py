@@ -1,0 +1,522 @@
+"""Strict loading of ``params.yaml`` into frozen dataclasses, one per stage section.
+
+Params are read as YAML 1.2 with ruamel, as DVC reads them (so ``1e-3`` is a number and
+``no`` is a string). Every key is checked against the dataclasses below: an unknown key
+is an error that names the dotted key and suggests the closest known one; a wrong type
+or an impossible value is an error that names the key, what was expected and what was
+found. All checks run before a stage does any work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+from ruamel.yaml import YAML
+from ruamel.yaml.error import YAMLError
+
+SCENES = ("FluidPour", "FluidCubeShake", "GranularPush")
+SETTINGS = ("Env1", "Env2", "Env3", "Env4", "Extrapolate")
+SceneName = Literal["FluidPour", "FluidCubeShake", "GranularPush"]
+SettingName = Literal["Env1", "Env2", "Env3", "Env4", "Extrapolate"]
+
+# The paper's supplementary "Robot Action Space" table (centimetres, robot frame: y up).
+PAPER_ACTION_RANGES_CM: dict[str, dict[str, tuple[float, float]]] = {
+    "FluidPour": {"x": (-29.11, -12.66), "y": (42.00, 60.00), "z": (-7.78, 7.78)},
+    "FluidCubeShake": {"x": (-3.25, 42.25), "y": (19.25, 19.25), "z": (-24.50, 24.00)},
+}
+
+
+class ConfigError(ValueError):
+    """A params file that cannot be used; the message names the file and dotted key."""
+
+
+# --- sections ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScaleParams:
+    """One named size of the whole pipeline."""
+
+    settings: tuple[SettingName, ...]
+    """Which of the scene table's settings are simulated."""
+    trajectories_per_setting: int
+    frames_per_trajectory: int
+    frame_dt_s: float
+    """Seconds between stored frames."""
+    particle_count_scale: float
+    """Particle counts are the table's times this; spacing grows so volumes stay."""
+
+    def _validate(self, key: str) -> None:
+        _positive(self.trajectories_per_setting, f"{key}.trajectories_per_setting")
+        _positive(self.frames_per_trajectory, f"{key}.frames_per_trajectory")
+        _positive(self.frame_dt_s, f"{key}.frame_dt_s")
+        if not 0 < self.particle_count_scale <= 1:
+            raise ConfigError(f"{key}.particle_count_scale: expected a number in (0, 1], got {self.particle_count_scale}")
+        if not self.settings:
+            raise ConfigError(f"{key}.settings: expected at least one setting")
+        if len(set(self.settings)) != len(self.settings):
+            raise ConfigError(f"{key}.settings: a setting is listed twice: {list(self.settings)}")
+
+
+@dataclass(frozen=True)
+class UnitsParams:
+    cm_per_unit: float
+    """Centimetres per scene unit, used to map the paper's robot action table (cm)."""
+    gravity_units_per_s2: float
+
+    def _validate(self, key: str) -> None:
+        _positive(self.cm_per_unit, f"{key}.cm_per_unit")
+        _positive(self.gravity_units_per_s2, f"{key}.gravity_units_per_s2")
+
+
+@dataclass(frozen=True)
+class SplitParams:
+    train_fraction: float
+    """Of each Env1-Env4 setting's trajectories; the rest are test. Extrapolate is test only."""
+
+    def _validate(self, key: str) -> None:
+        if not 0 < self.train_fraction < 1:
+            raise ConfigError(f"{key}.train_fraction: expected a number in (0, 1), got {self.train_fraction}")
+
+
+@dataclass(frozen=True)
+class FluidPourSetting:
+    cup_size_xyz: tuple[float, float, float]
+    """X2, Y2, Z2 of the table: the pouring cup's width, depth, height (outer)."""
+    container_size_xyz: tuple[float, float, float]
+    """X1, Y1, Z1: the receiving container (outer)."""
+    water_particles: int
+    """Amount of water: particles at particle_count_scale 1; the water starts in the cup."""
+
+
+@dataclass(frozen=True)
+class FluidCubeShakeSetting:
+    container_size_xy: tuple[float, float]
+    """X1, Y1 of the table: the shaken container's width and depth (outer)."""
+    cubes: int
+    water_particles: int
+
+
+@dataclass(frozen=True)
+class GranularPushSetting:
+    granular_particles: int
+
+
+@dataclass(frozen=True)
+class FluidPourActions:
+    cup_x_cm: tuple[float, float]
+    """Robot-frame ranges of the cup's centre, as the paper's action table (y is height)."""
+    cup_y_cm: tuple[float, float]
+    cup_z_cm: tuple[float, float]
+    tilt_deg: tuple[float, float]
+    """Range of the cup's tilt about the world y axis (0 upright)."""
+    tilt_segment_s: tuple[float, float]
+    """Duration range of one tilt forward or back."""
+
+
+@dataclass(frozen=True)
+class FluidCubeShakeActions:
+    container_x_cm: tuple[float, float]
+    container_y_cm: tuple[float, float]
+    container_z_cm: tuple[float, float]
+    segment_s: tuple[float, float]
+    """Duration range of one smooth move between random waypoints."""
+    max_step_cm: float
+    """Largest distance between consecutive waypoints."""
+
+
+@dataclass(frozen=True)
+class GranularPushActions:
+    push_region_xy: tuple[float, float, float, float]
+    """xmin, xmax, ymin, ymax of push start and end points (must lie on the table)."""
+    push_length: tuple[float, float]
+    speed_units_per_s: float
+    lift_height: float
+    """Height above the pile top at which the pusher travels between pushes."""
+    travel_s: float
+    """Seconds to lift, travel to the next start and lower."""
+
+
+@dataclass(frozen=True)
+class FluidPourScene:
+    particle_spacing: float
+    settle_s: float
+    """Simulated seconds before the first stored frame, shapes at rest."""
+    """Rest distance of particles at particle_count_scale 1 (scene units)."""
+    robot_origin_cm: tuple[float, float, float]
+    """Robot-frame point (cm) that maps to the world origin (table centre)."""
+    domain_min: tuple[float, float, float]
+    domain_max: tuple[float, float, float]
+    table_size_xy: tuple[float, float]
+    settings: dict[SettingName, FluidPourSetting]
+    actions: FluidPourActions
+
+
+@dataclass(frozen=True)
+class FluidCubeShakeScene:
+    particle_spacing: float
+    settle_s: float
+    """Simulated seconds before the first stored frame, shapes at rest."""
+    robot_origin_cm: tuple[float, float, float]
+    domain_min: tuple[float, float, float]
+    domain_max: tuple[float, float, float]
+    table_size_xy: tuple[float, float]
+    container_height: float
+    """Z1 of the shaken container; the paper's table does not give it."""
+    cube_size: float
+    cube_density_ratio: float
+    """Cube density over water density (< 1: cubes float)."""
+    settings: dict[SettingName, FluidCubeShakeSetting]
+    actions: FluidCubeShakeActions
+
+
+@dataclass(frozen=True)
+class GranularPushScene:
+    particle_spacing: float
+    settle_s: float
+    """Simulated seconds before the first stored frame, shapes at rest."""
+    domain_min: tuple[float, float, float]
+    domain_max: tuple[float, float, float]
+    table_size_xy: tuple[float, float]
+    pile_region_xy: tuple[float, float, float, float]
+    """xmin, xmax, ymin, ymax of the pile's random initial centre."""
+    pile_aspect: float
+    """Height over width of the column that collapses into the initial pile."""
+    pusher_size_xyz: tuple[float, float, float]
+    """Width (across the push), thickness (along it), height of the board."""
+    pusher_width_scale: float
+    """Multiplies the pusher width (the paper's wider-pusher test uses 2 and 5)."""
+    settings: dict[SettingName, GranularPushSetting]
+    actions: GranularPushActions
+
+
+@dataclass(frozen=True)
+class ScenesParams:
+    FluidPour: FluidPourScene
+    FluidCubeShake: FluidCubeShakeScene
+    GranularPush: GranularPushScene
+
+    def get(self, name: str) -> FluidPourScene | FluidCubeShakeScene | GranularPushScene:
+        if name not in SCENES:
+            raise ConfigError(f"scene {name!r}: expected one of {', '.join(SCENES)}{_suggest(name, SCENES)}")
+        return getattr(self, name)
+
+
+@dataclass(frozen=True)
+class SolverParams:
+    iterations: int
+    kernel_radius_spacings: float
+    lambda_relaxation: float
+    scorr_k: float
+    scorr_dq: float
+    scorr_n: int
+    xsph_viscosity: float
+    cohesion: float
+    solid_density_scale: float
+    contact_distance_spacings: float
+    friction_static: float
+    friction_kinetic: float
+    shape_friction_static: float
+    shape_friction_kinetic: float
+    sor: float
+    cfl: float
+    """Substep length = cfl * spacing / max_speed."""
+    max_speed_units_per_s: float
+    damping_per_s: float
+
+    def _validate(self, key: str) -> None:
+        _positive(self.iterations, f"{key}.iterations")
+        for name in ("kernel_radius_spacings", "contact_distance_spacings", "cfl", "max_speed_units_per_s", "sor"):
+            _positive(getattr(self, name), f"{key}.{name}")
+        for name in ("lambda_relaxation", "scorr_k", "xsph_viscosity", "cohesion", "friction_static",
+                     "friction_kinetic", "shape_friction_static", "shape_friction_kinetic", "damping_per_s"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{key}.{name}: expected a number >= 0, got {getattr(self, name)}")
+        if self.cfl > 1:
+            raise ConfigError(f"{key}.cfl: expected a number in (0, 1], got {self.cfl}")
+
+
+@dataclass(frozen=True)
+class SimulateParams:
+    arch: Literal["cpu", "gpu"]
+    workers: int
+    """Worker processes, one trajectory each at a time."""
+    threads_per_worker: int
+    wall_thickness: float
+    shape_point_spacing: float
+    """Spacing of the points sampled on shape surfaces (scene units)."""
+    table_point_spacing: float
+    """Spacing of the points sampled on the table top (scene units)."""
+    solver: SolverParams
+
+    def _validate(self, key: str) -> None:
+        _positive(self.workers, f"{key}.workers")
+        _positive(self.threads_per_worker, f"{key}.threads_per_worker")
+        _positive(self.wall_thickness, f"{key}.wall_thickness")
+        _positive(self.shape_point_spacing, f"{key}.shape_point_spacing")
+        _positive(self.table_point_spacing, f"{key}.table_point_spacing")
+
+
+@dataclass(frozen=True)
+class Params:
+    """The whole params file; stages read ``scale_params`` and their own section."""
+
+    scale: Literal["tiny", "default", "paper"]
+    seed: int
+    scales: dict[Literal["tiny", "default", "paper"], ScaleParams]
+    units: UnitsParams
+    split: SplitParams
+    scenes: ScenesParams
+    simulate: SimulateParams
+    source: str = field(default="params.yaml", compare=False)
+
+    @property
+    def scale_params(self) -> ScaleParams:
+        return self.scales[self.scale]
+
+    def _validate(self, key: str) -> None:
+        if self.scale not in self.scales:
+            raise ConfigError(f"scale: {self.scale!r} has no entry under scales ({', '.join(self.scales)})")
+        if self.seed < 0:
+            raise ConfigError(f"seed: expected an integer >= 0, got {self.seed}")
+        _validate_scenes(self)
+
+
+# --- scene checks that need several sections -----------------------------------------
+def scaled_spacing(base_spacing: float, count_scale: float) -> float:
+    """Particle spacing at a count scale: fewer, larger particles fill the same volume."""
+    return base_spacing * count_scale ** (-1.0 / 3.0)
+
+
+def _validate_scenes(p: Params) -> None:
+    t = p.simulate.wall_thickness
+    for scene in SCENES:
+        sc = p.scenes.get(scene)
+        key = f"scenes.{scene}"
+        _positive(sc.particle_spacing, f"{key}.particle_spacing")
+        if sc.settle_s < 0:
+            raise ConfigError(f"{key}.settle_s: expected a number >= 0, got {sc.settle_s}")
+        for i, name in enumerate("xyz"):
+            if sc.domain_min[i] >= sc.domain_max[i]:
+                raise ConfigError(f"{key}.domain_min: {name} must be below domain_max's {name}")
+        if sc.domain_min[2] != 0:
+            raise ConfigError(f"{key}.domain_min: z must be 0 (the table top), got {sc.domain_min[2]}")
+        for i in range(2):
+            _positive(sc.table_size_xy[i], f"{key}.table_size_xy")
+        missing = [s for s in SETTINGS if s not in sc.settings]
+        if missing:
+            raise ConfigError(f"{key}.settings: missing {', '.join(missing)} (the paper's table has all five)")
+        for setting, st in sc.settings.items():
+            skey = f"{key}.settings.{setting}"
+            for name, value in dataclasses.asdict(st).items():
+                values = value if isinstance(value, (tuple, list)) else [value]
+                for v in values:
+                    _positive(v, f"{skey}.{name}")
+            if scene == "FluidPour":
+                cup = st.cup_size_xyz
+                inner = (cup[0] - 2 * t) * (cup[1] - 2 * t) * (cup[2] - t)
+                water = st.water_particles * sc.particle_spacing**3
+                if min(cup[:2]) <= 2 * t or water > inner:
+                    raise ConfigError(
+                        f"{skey}.water_particles: {st.water_particles} particles fill {water:.3f} units^3, "
+                        f"more than the cup's inner {max(inner, 0):.3f} units^3 (cup_size_xyz {list(cup)})"
+                    )
+            elif scene == "FluidCubeShake":
+                x, y = st.container_size_xy
+                inner = (x - 2 * t) * (y - 2 * t) * (sc.container_height - t)
+                water = st.water_particles * sc.particle_spacing**3 + st.cubes * sc.cube_size**3
+                if min(x, y) <= 2 * t or water > inner:
+                    raise ConfigError(
+                        f"{skey}.water_particles: water and cubes fill {water:.3f} units^3, more than the "
+                        f"container's inner {max(inner, 0):.3f} units^3 (container_size_xy {[x, y]})"
+                    )
+                if st.cubes * sc.cube_size**2 > (x - 2 * t) * (y - 2 * t):
+                    raise ConfigError(f"{skey}.cubes: {st.cubes} cubes of size {sc.cube_size} do not fit side by side")
+        if scene in PAPER_ACTION_RANGES_CM:
+            _check_action_ranges(scene, sc.actions)
+        if scene == "FluidCubeShake":
+            _positive(sc.container_height, f"{key}.container_height")
+            _positive(sc.cube_size, f"{key}.cube_size")
+            _positive(sc.cube_density_ratio, f"{key}.cube_density_ratio")
+            _positive(sc.actions.max_step_cm, f"{key}.actions.max_step_cm")
+            _ordered(sc.actions.segment_s, f"{key}.actions.segment_s", positive=True)
+        if scene == "FluidPour":
+            _ordered(sc.actions.tilt_deg, f"{key}.actions.tilt_deg")
+            if sc.actions.tilt_deg[0] < 0 or sc.actions.tilt_deg[1] > 180:
+                raise ConfigError(f"{key}.actions.tilt_deg: expected a range within [0, 180], got {list(sc.actions.tilt_deg)}")
+            _ordered(sc.actions.tilt_segment_s, f"{key}.actions.tilt_segment_s", positive=True)
+        if scene == "GranularPush":
+            a = sc.actions
+            hx, hy = sc.table_size_xy[0] / 2, sc.table_size_xy[1] / 2
+            for name, reg in (("actions.push_region_xy", a.push_region_xy), ("pile_region_xy", sc.pile_region_xy)):
+                if not (-hx <= reg[0] < reg[1] <= hx and -hy <= reg[2] < reg[3] <= hy):
+                    raise ConfigError(
+                        f"{key}.{name}: expected xmin < xmax within [{-hx}, {hx}] and ymin < ymax within "
+                        f"[{-hy}, {hy}] (the table), got {list(reg)}"
+                    )
+            _ordered(a.push_length, f"{key}.actions.push_length", positive=True)
+            _positive(a.speed_units_per_s, f"{key}.actions.speed_units_per_s")
+            _positive(a.travel_s, f"{key}.actions.travel_s")
+            _positive(a.lift_height, f"{key}.actions.lift_height")
+            _positive(sc.pile_aspect, f"{key}.pile_aspect")
+            _positive(sc.pusher_width_scale, f"{key}.pusher_width_scale")
+            for v in sc.pusher_size_xyz:
+                _positive(v, f"{key}.pusher_size_xyz")
+
+
+def _check_action_ranges(scene: str, actions: Any) -> None:
+    prefix = "cup" if scene == "FluidPour" else "container"
+    for axis, (lo, hi) in PAPER_ACTION_RANGES_CM[scene].items():
+        name = f"{prefix}_{axis}_cm"
+        got = getattr(actions, name)
+        if got[0] > got[1] or got[0] < lo - 1e-9 or got[1] > hi + 1e-9:
+            raise ConfigError(
+                f"scenes.{scene}.actions.{name}: expected a range within the paper's action table "
+                f"[{lo}, {hi}] cm, got {list(got)}"
+            )
+
+
+# --- generic typed conversion ---------------------------------------------------------
+def _positive(value: float, key: str) -> None:
+    if not value > 0:
+        raise ConfigError(f"{key}: expected a number > 0, got {value}")
+
+
+def _ordered(rng: tuple[float, float], key: str, positive: bool = False) -> None:
+    if rng[0] > rng[1] or (positive and rng[0] <= 0):
+        need = "0 < min <= max" if positive else "min <= max"
+        raise ConfigError(f"{key}: expected [min, max] with {need}, got {list(rng)}")
+
+
+def _suggest(name: str, known: typing.Iterable[str]) -> str:
+    close = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _type_name(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin in (tuple, list):
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} numbers" if all(a in (int, float) for a in args) else f"a list of {len(args)} items"
+    if origin is dict:
+        return "a mapping"
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(tp, str(tp))
+
+
+def _convert(tp: Any, value: Any, key: str) -> Any:
+    origin = get_origin(tp)
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}{_suggest(value, map(str, choices))}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        errors = []
+        for arm in get_args(tp):
+            try:
+                return _convert(arm, value, key)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0])
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, key)
+    if origin is dict:
+        ktype, vtype = get_args(tp)
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        out = {}
+        for k, v in value.items():
+            sub = f"{key}.{k}"
+            if get_origin(ktype) is Literal and k not in get_args(ktype):
+                raise ConfigError(
+                    f"{sub}: unknown key; expected one of {', '.join(get_args(ktype))}{_suggest(k, get_args(ktype))}"
+                )
+            out[k] = _convert(vtype, v, sub)
+        return out
+    if origin in (tuple, list):
+        args = get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key}: expected {_type_name(tp)}, got {len(value)} items: {list(value)!r}")
+        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp!r} at {key}")
+
+
+def _build(cls: type, data: Any, key: str) -> Any:
+    where = key or "the top level"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "source"}
+    for k in data:
+        if k not in fields:
+            dotted = f"{key}.{k}" if key else str(k)
+            raise ConfigError(f"{dotted}: unknown key{_suggest(k, fields)}")
+    kwargs = {}
+    for name, f in fields.items():
+        dotted = f"{key}.{name}" if key else name
+        if name not in data:
+            if f.default is not dataclasses.MISSING:
+                continue
+            raise ConfigError(f"{dotted}: missing (expected {_type_name(hints[name])})")
+        kwargs[name] = _convert(hints[name], data[name], dotted)
+    obj = cls(**kwargs)
+    validate = getattr(obj, "_validate", None)
+    if validate is not None:
+        validate(key)
+    return obj
+
+
+def read_yaml(path: str | Path) -> Any:
+    """YAML 1.2, as DVC reads params (ruamel, safe)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such params file")
+    yaml = YAML(typ="safe", pure=True)
+    yaml.version = (1, 2)
+    try:
+        return yaml.load(path.read_text())
+    except YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+
+
+def load_params(path: str | Path = "params.yaml") -> Params:
+    """Load and check the whole params file; raises ConfigError naming file and key."""
+    data = read_yaml(path)
+    try:
+        params = _build(Params, data, "")
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    return dataclasses.replace(params, source=str(path))

@@ -1,0 +1,129 @@
+# intphys parameters. Read as YAML 1.2 (as DVC does) by intphys.config.load_params,
+# which refuses unknown keys, wrong types and impossible values before any work.
+# Lengths are in the paper's scene units (those of its supplementary table); times in s.
+
+# The size the whole pipeline runs at: tiny (CI, minutes), default (a 2-core CPU,
+# meaningful results), paper (500 trajectories x 300 frames per scene, for a GPU).
+scale: default
+seed: 0
+
+scales:
+  tiny:
+    settings: [Env1, Extrapolate]   # which settings of the scene table are simulated
+    trajectories_per_setting: 2
+    frames_per_trajectory: 20
+    frame_dt_s: 0.1
+    particle_count_scale: 0.08      # x the table's particle counts (spacing grows to fill the same volume)
+  default:
+    settings: [Env1, Env2, Env3, Env4, Extrapolate]
+    trajectories_per_setting: 8
+    frames_per_trajectory: 60
+    frame_dt_s: 0.08333333333333333
+    particle_count_scale: 0.25
+  paper:
+    settings: [Env1, Env2, Env3, Env4, Extrapolate]
+    trajectories_per_setting: 100   # 5 settings x 100 = the paper's 500 trajectories per scene
+    frames_per_trajectory: 300
+    frame_dt_s: 0.016666666666666666
+    particle_count_scale: 1.0
+
+units:
+  # The paper gives the robot's action ranges in cm; 25 cm per unit makes its
+  # point-sampling regions (55 cm and 63 cm cubes) cover the containers of its table.
+  cm_per_unit: 25.0
+  gravity_units_per_s2: 9.81        # FleX's default gravity in scene units
+
+split:
+  train_fraction: 0.8               # of each Env1-Env4 setting; the rest is test; Extrapolate is test only
+
+scenes:
+  FluidPour:
+    particle_spacing: 0.033         # fluid rest spacing at particle_count_scale 1
+    robot_origin_cm: [-2.91, 3.25, 0.0]  # robot-frame point at the world origin (robot y is height)
+    domain_min: [-1.6, -1.6, 0.0]   # simulation box; z = 0 is the table top
+    domain_max: [1.6, 1.6, 3.4]
+    table_size_xy: [3.2, 3.2]
+    settle_s: 0.4
+    settings:                       # the paper's supplementary table (X2 Y2 Z2 cup; X1 Y1 Z1 container)
+      Env1: {cup_size_xyz: [0.53, 0.53, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 5125}
+      Env2: {cup_size_xyz: [0.53, 0.81, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 5125}
+      Env3: {cup_size_xyz: [0.81, 0.53, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 6125}
+      Env4: {cup_size_xyz: [0.81, 0.81, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 5375}
+      Extrapolate: {cup_size_xyz: [0.81, 0.81, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 7625}
+    actions:                        # cup centre ranges as the paper's robot action table (cm, robot frame)
+      cup_x_cm: [-29.11, -12.66]
+      cup_y_cm: [42.0, 60.0]
+      cup_z_cm: [-7.78, 7.78]
+      tilt_deg: [0.0, 115.0]        # tilt about world y, towards +x (the container)
+      tilt_segment_s: [0.5, 1.2]    # duration of one tilt forward or back
+  FluidCubeShake:
+    particle_spacing: 0.055
+    robot_origin_cm: [19.5, 0.0, -0.25]
+    domain_min: [-1.8, -1.8, 0.0]
+    domain_max: [1.8, 1.8, 1.8]
+    table_size_xy: [3.6, 3.6]
+    settle_s: 0.5
+    container_height: 1.0           # Z1; not in the paper's table
+    cube_size: 0.3
+    cube_density_ratio: 0.5         # cube / water density: cubes float
+    settings:
+      Env1: {container_size_xy: [0.88, 0.88], cubes: 1, water_particles: 2173}
+      Env2: {container_size_xy: [0.88, 1.32], cubes: 1, water_particles: 3322}
+      Env3: {container_size_xy: [1.32, 0.88], cubes: 2, water_particles: 3322}
+      Env4: {container_size_xy: [1.32, 1.32], cubes: 2, water_particles: 4858}
+      Extrapolate: {container_size_xy: [1.32, 1.32], cubes: 3, water_particles: 4983}
+    actions:                        # container centre ranges as the paper's table (cm, robot frame)
+      container_x_cm: [-3.25, 42.25]
+      container_y_cm: [19.25, 19.25]
+      container_z_cm: [-24.5, 24.0]
+      segment_s: [0.35, 0.8]        # duration of one smooth move between random waypoints
+      max_step_cm: 10.0             # largest distance between consecutive waypoints
+  GranularPush:
+    particle_spacing: 0.05
+    domain_min: [-2.5, -2.5, 0.0]
+    domain_max: [2.5, 2.5, 2.2]
+    table_size_xy: [5.0, 5.0]
+    settle_s: 1.2
+    pile_region_xy: [-0.4, 0.4, -0.4, 0.4]   # random initial centre of the pile
+    pile_aspect: 1.6                # height / width of the column that collapses into the pile
+    pusher_size_xyz: [0.6, 0.06, 0.4]        # width across the push, thickness, height
+    pusher_width_scale: 1.0         # the paper's wider-pusher test uses 2 and 5
+    settings:
+      Env1: {granular_particles: 2197}
+      Env2: {granular_particles: 4032}
+      Env3: {granular_particles: 5832}
+      Env4: {granular_particles: 9261}
+      Extrapolate: {granular_particles: 12167}
+    actions:
+      push_region_xy: [-2.0, 2.0, -2.0, 2.0]  # starts and ends of pushes; within the table
+      push_length: [0.6, 1.4]
+      speed_units_per_s: 1.0
+      lift_height: 0.15             # clearance above the initial column while travelling
+      travel_s: 0.6                 # lift, travel to the next start, lower
+
+simulate:
+  arch: cpu                         # cpu | gpu
+  workers: 2                        # processes, one trajectory each at a time
+  threads_per_worker: 1             # results are bit-identical for any thread count
+  wall_thickness: 0.03
+  shape_point_spacing: 0.08         # points sampled on shape surfaces (the dynamics model's known states)
+  table_point_spacing: 0.2
+  solver:
+    iterations: 3                   # constraint iterations per substep
+    kernel_radius_spacings: 1.7     # SPH support h
+    lambda_relaxation: 0.01         # PBF eq. 11 epsilon, relative to the rest stiffness
+    scorr_k: 0.001                  # artificial pressure (PBF eq. 13), relative to the rest lambda
+    scorr_dq: 0.2                   # in multiples of h
+    scorr_n: 4
+    xsph_viscosity: 0.05
+    cohesion: 0.02                  # peak cohesion acceleration, in multiples of gravity
+    solid_density_scale: 1.0        # weight of rigid/granular particles in the fluid density
+    contact_distance_spacings: 1.0
+    friction_static: 0.75           # particle-particle, granular and rigid
+    friction_kinetic: 0.6
+    shape_friction_static: 0.75     # against shapes and the table, granular and rigid
+    shape_friction_kinetic: 0.6
+    sor: 1.5                        # over-relaxation of averaged contact corrections
+    cfl: 0.5                        # substep = cfl * spacing / max speed
+    max_speed_units_per_s: 6.0
+    damping_per_s: 0.0

@@ -64,6 +64,20 @@ class Controller:
         raise NotImplementedError
 
 
+class StaticController(Controller):
+    """Shapes that never move (tests, and settling)."""
+
+    def __init__(self, R: np.ndarray, t: np.ndarray, n_actions: int = 0):
+        self.n_shapes = len(t)
+        self.R, self.t, self.n_actions = R, t, n_actions
+
+    def poses(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.R.copy(), self.t.copy()
+
+    def action(self, t: float) -> np.ndarray:
+        return np.zeros(self.n_actions)
+
+
 # --- geometry helpers -------------------------------------------------------------------
 def rot_y(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)

@@ -61,8 +61,9 @@ def dvc_env() -> dict[str, str]:
 
 
 def dvc(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    res = subprocess.run([str(Path(sys.executable).parent / "dvc"), *args], cwd=cwd, env=dvc_env(),
-                         capture_output=True, text=True)
+    res = subprocess.run(
+        [str(Path(sys.executable).parent / "dvc"), *args], cwd=cwd, env=dvc_env(), capture_output=True, text=True
+    )
     assert res.returncode == 0, f"dvc {' '.join(args)} failed:\n{res.stdout}\n{res.stderr}"
     return res
 

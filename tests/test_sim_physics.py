@@ -37,15 +37,33 @@ def tank(p, spacing, size, fill_height, cubes=0, cube_size=0.3, density_ratio=0.
         inst.append(np.full(len(lat), k))
         inv.append(np.full(len(lat), 1 / density_ratio))
     ctrl = StaticController(np.stack([np.eye(3)] * 2), np.zeros((2, 3)))
-    return Scene("Tank", "test", spacing, np.concatenate(parts), np.concatenate(mats), np.concatenate(inst),
-                 np.concatenate(inv), ["table", "container"], boxes, np.zeros((0, 3)), np.zeros(0, int), ctrl, [])
+    return Scene(
+        "Tank",
+        "test",
+        spacing,
+        np.concatenate(parts),
+        np.concatenate(mats),
+        np.concatenate(inst),
+        np.concatenate(inv),
+        ["table", "container"],
+        boxes,
+        np.zeros((0, 3)),
+        np.zeros(0, int),
+        ctrl,
+        [],
+    )
 
 
 def run_static(p, scene, seconds, frames=10):
     solver = ParticleSolver(
         dataclasses.replace(solver_settings(p, "FluidCubeShake"), spacing=scene.spacing),
-        max_particles=len(scene.positions), max_bodies=4, max_boxes=10, max_shapes=3,
-        domain_lo=(-1.5, -1.5, 0.0), domain_hi=(1.5, 1.5, 2.0))
+        max_particles=len(scene.positions),
+        max_bodies=4,
+        max_boxes=10,
+        max_shapes=3,
+        domain_lo=(-1.5, -1.5, 0.0),
+        domain_hi=(1.5, 1.5, 2.0),
+    )
     return simulate(scene, solver, frames, seconds / (frames - 1), 0.0, p), solver
 
 
@@ -71,8 +89,12 @@ def test_settled_fluid_density_within_5_percent(settled_tank):
     np.add.at(rho, pairs[:, 1], w)
     rho /= solver.rho0
     top = np.quantile(x[:, 2], 0.99)
-    inner = (np.abs(x[:, 0]) < 0.45 - WALL - h) & (np.abs(x[:, 1]) < 0.45 - WALL - h) \
-        & (x[:, 2] > WALL + h) & (x[:, 2] < top - h)
+    inner = (
+        (np.abs(x[:, 0]) < 0.45 - WALL - h)
+        & (np.abs(x[:, 1]) < 0.45 - WALL - h)
+        & (x[:, 2] > WALL + h)
+        & (x[:, 2] < top - h)
+    )
     assert inner.sum() > 50
     assert abs(rho[inner].mean() - 1) < 0.05, rho[inner].mean()
     # And macroscopically: the water fills the volume its particles own.
@@ -176,10 +198,31 @@ def test_granular_pile_settles_to_angle_of_repose(taichi_cpu, params):
     col += rng.uniform(-0.15, 0.15, col.shape) * s
     col[:, 2] = np.maximum(col[:, 2], s / 2)
     ctrl = StaticController(np.eye(3)[None], np.zeros((1, 3)))
-    scene = Scene("Heap", "test", s, col, np.full(n, GRANULAR), np.full(n, -1), np.ones(n), ["table"],
-                  np.zeros((0, 7)), np.zeros((0, 3)), np.zeros(0, int), ctrl, [])
-    solver = ParticleSolver(dataclasses.replace(solver_settings(p, "GranularPush"), spacing=s), n, 1, 1, 1,
-                            (-2.0, -2.0, 0.0), (2.0, 2.0, 2.5), fluid=False)
+    scene = Scene(
+        "Heap",
+        "test",
+        s,
+        col,
+        np.full(n, GRANULAR),
+        np.full(n, -1),
+        np.ones(n),
+        ["table"],
+        np.zeros((0, 7)),
+        np.zeros((0, 3)),
+        np.zeros(0, int),
+        ctrl,
+        [],
+    )
+    solver = ParticleSolver(
+        dataclasses.replace(solver_settings(p, "GranularPush"), spacing=s),
+        n,
+        1,
+        1,
+        1,
+        (-2.0, -2.0, 0.0),
+        (2.0, 2.0, 2.5),
+        fluid=False,
+    )
     traj = simulate(scene, solver, 6, 0.5, 0.0, p)
     x = traj.positions[-1]
     v = np.linalg.norm(traj.positions[-1] - traj.positions[-2], axis=1) / 0.5

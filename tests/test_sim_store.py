@@ -35,8 +35,18 @@ def write_params(path: Path, **simulate) -> Path:
 
 
 def run_stage(workdir: Path, params: Path, scene: str = SCENE, **kw) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(REPO / "stages" / "simulate.py"), "--scene", scene, "--params", str(params),
-           "--out", str(workdir / f"{scene}.zarr"), "--metrics", str(workdir / f"{scene}.json")]
+    cmd = [
+        sys.executable,
+        str(REPO / "stages" / "simulate.py"),
+        "--scene",
+        scene,
+        "--params",
+        str(params),
+        "--out",
+        str(workdir / f"{scene}.zarr"),
+        "--metrics",
+        str(workdir / f"{scene}.json"),
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, **kw)
 
 
@@ -48,8 +58,10 @@ def store_bytes(path: Path) -> dict[str, bytes]:
 def stores(tmp_path_factory):
     """The same tiny scene simulated twice: 1 worker x 1 thread, and 2 workers x 2 threads."""
     out = {}
-    for name, kw in (("serial", {"workers": 1, "threads_per_worker": 1}),
-                     ("parallel", {"workers": 2, "threads_per_worker": 2})):
+    for name, kw in (
+        ("serial", {"workers": 1, "threads_per_worker": 1}),
+        ("parallel", {"workers": 2, "threads_per_worker": 2}),
+    ):
         d = tmp_path_factory.mktemp(name)
         res = run_stage(d, write_params(d / "params.yaml", **kw))
         assert res.returncode == 0, res.stderr
@@ -141,8 +153,20 @@ def test_exception_mid_stage_leaves_no_store(tmp_path):
         "mod.write_trajectory = boom\n"
         "mod.main()\n"
     )
-    cmd = [sys.executable, "-c", driver, "simulate", "--scene", SCENE, "--params", str(params),
-           "--out", str(tmp_path / "x.zarr"), "--metrics", str(tmp_path / "x.json")]
+    cmd = [
+        sys.executable,
+        "-c",
+        driver,
+        "simulate",
+        "--scene",
+        SCENE,
+        "--params",
+        str(params),
+        "--out",
+        str(tmp_path / "x.zarr"),
+        "--metrics",
+        str(tmp_path / "x.json"),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode != 0 and "disk full" in res.stderr
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "x.json").exists()
@@ -152,8 +176,18 @@ def test_exception_mid_stage_leaves_no_store(tmp_path):
 def test_sigint_mid_stage_leaves_no_store_and_next_run_cleans_up(tmp_path):
     params = write_params(tmp_path / "params.yaml", workers=2)
     out = tmp_path / f"{SCENE}.zarr"
-    cmd = [sys.executable, str(REPO / "stages" / "simulate.py"), "--scene", SCENE, "--params", str(params),
-           "--out", str(out), "--metrics", str(tmp_path / "m.json")]
+    cmd = [
+        sys.executable,
+        str(REPO / "stages" / "simulate.py"),
+        "--scene",
+        SCENE,
+        "--params",
+        str(params),
+        "--out",
+        str(out),
+        "--metrics",
+        str(tmp_path / "m.json"),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and not list(tmp_path.glob(f".{out.name}.tmp-*/trajectories")):

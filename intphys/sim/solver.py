@@ -71,12 +71,10 @@ class ParticleSolver:
         domain_hi: tuple[float, float, float],
         fluid: bool = True,
         max_neighbors: int = 64,
-        cell_capacity: int = 32,
     ) -> None:
         self.settings = s = settings
         self.max_particles = max_particles
         self.max_neighbors = max_neighbors
-        self.cell_capacity = cell_capacity
         self.radius = 0.5 * s.spacing
         self.h = s.kernel_radius * s.spacing
         self.contact = s.contact_distance * s.spacing
@@ -121,9 +119,15 @@ class ParticleSolver:
         self.grad_wall = ti.Vector.field(3, ti.f32, n)  # wall part of grad_i C_i
         self.nbr = ti.field(ti.i32, (n, max_neighbors))
         self.nbr_count = ti.field(ti.i32, n)
-        self.cell_count = ti.field(ti.i32, self.grid_dims)
-        self.cell_items = ti.field(ti.i32, self.grid_dims + (cell_capacity,))
-        self.overflow = ti.field(ti.i32, ())  # neighbours or cell slots that did not fit
+        # A counting sort of the particles by cell (z fastest), so the three cells along
+        # z of every (dx, dy) column are one contiguous run of the sorted array.
+        self.n_cells = int(np.prod(self.grid_dims))
+        self.cell_count = ti.field(ti.i32, self.n_cells)
+        self.cell_start = ti.field(ti.i32, self.n_cells + 1)
+        self.particle_cell = ti.field(ti.i32, n)
+        self.sorted_ids = ti.field(ti.i32, n)
+        self.cell_range = ti.field(ti.i32, 2)  # the lowest and highest occupied linear cell
+        self.overflow = ti.field(ti.i32, ())  # neighbours that did not fit
 
         self.body_start = ti.field(ti.i32, max(max_bodies, 1))
         self.body_size = ti.field(ti.i32, max(max_bodies, 1))
@@ -137,6 +141,14 @@ class ParticleSolver:
         self.shape_t = ti.Vector.field(3, ti.f32, ns)
         self.shape_R_prev = ti.Matrix.field(3, 3, ti.f32, ns)
         self.shape_t_prev = ti.Vector.field(3, ti.f32, ns)
+        # A sphere around each shape's boxes (world frame, current pose): particles
+        # farther than its radius plus the SPH support skip the shape's boxes.
+        self.shape_centre = ti.Vector.field(3, ti.f32, ns)
+        self.shape_radius = ti.field(ti.f32, ns)
+        self.shape_box_start = ti.field(ti.i32, ns)  # each shape's boxes are contiguous
+        self.shape_box_count = ti.field(ti.i32, ns)
+        self.n_shapes_f = ti.field(ti.i32, ())
+        self._local_sphere = np.zeros((ns, 4), np.float32)
 
         self.n = ti.field(ti.i32, ())
         self.n_bodies = ti.field(ti.i32, ())
@@ -260,6 +272,26 @@ class ParticleSolver:
         self.box_center.from_numpy(bx[:, 1:4])
         self.box_half.from_numpy(bx[:, 4:7])
         self.n_boxes[None] = len(boxes)
+        self._local_sphere[:] = 0.0
+        starts = np.zeros(self.shape_box_start.shape[0], np.int32)
+        counts = np.zeros_like(starts)
+        shape_of = bx[: len(boxes), 0].astype(int)
+        if len(shape_of) and np.any(np.diff(shape_of) < 0):
+            raise ValueError("boxes: rows must be grouped by shape, in increasing shape order")
+        for sh in range(len(shape_t)):
+            rows = bx[: len(boxes)][shape_of == sh]
+            idx = np.flatnonzero(shape_of == sh)
+            if len(idx):
+                starts[sh], counts[sh] = idx[0], len(idx)
+            if len(rows):
+                lo = (rows[:, 1:4] - rows[:, 4:7]).min(0)
+                hi = (rows[:, 1:4] + rows[:, 4:7]).max(0)
+                self._local_sphere[sh, :3] = 0.5 * (lo + hi)
+                self._local_sphere[sh, 3] = 0.5 * float(np.linalg.norm(hi - lo))
+        self.shape_radius.from_numpy(self._local_sphere[:, 3].copy())
+        self.shape_box_start.from_numpy(starts)
+        self.shape_box_count.from_numpy(counts)
+        self.n_shapes_f[None] = len(shape_t)
         self.n_shapes = len(shape_t)
         self._R_np = np.zeros((self.shape_R.shape[0], 3, 3), np.float32)
         self._t_np = np.zeros((self.shape_R.shape[0], 3), np.float32)
@@ -276,6 +308,8 @@ class ParticleSolver:
         self._t_np[: len(t)] = t
         self.shape_R.from_numpy(self._R_np)
         self.shape_t.from_numpy(self._t_np)
+        centres = np.einsum("sij,sj->si", self._R_np, self._local_sphere[:, :3]) + self._t_np
+        self.shape_centre.from_numpy(centres.astype(np.float32))
 
     def step(self, dt: float) -> None:
         """One substep of length ``dt`` seconds (PBF Algorithm 1)."""
@@ -352,22 +386,24 @@ class ParticleSolver:
         thinnest extent is the slab thickness)."""
         rho = 0.0
         grad = ti.Vector([0.0, 0.0, 0.0])
-        for b in range(self.n_boxes[None]):
-            sh = self.box_shape[b]
-            rot = self.shape_R[sh]
-            loc = rot.transpose() @ (pi - self.shape_t[sh]) - self.box_center[b]
-            half = self.box_half[b]
-            out = ti.max(ti.abs(loc) - half, 0.0)
-            d = out.norm()
-            if d < self.h:
-                thick = 2.0 * ti.min(half[0], ti.min(half[1], half[2]))
-                psi0, dpsi0 = self.wall_lookup(d)
-                psi1, dpsi1 = self.wall_lookup(d + thick)
-                nrm = ti.Vector([0.0, 0.0, 1.0])
-                if d > 1e-9:
-                    nrm = rot @ (out * ti.math.sign(loc) / d)
-                rho += psi0 - psi1
-                grad += (dpsi0 - dpsi1) * nrm
+        for sh in range(self.n_shapes_f[None]):
+            if (pi - self.shape_centre[sh]).norm() < self.shape_radius[sh] + self.h:
+                rot = self.shape_R[sh]
+                loc0 = rot.transpose() @ (pi - self.shape_t[sh])
+                for b in range(self.shape_box_start[sh], self.shape_box_start[sh] + self.shape_box_count[sh]):
+                    loc = loc0 - self.box_center[b]
+                    half = self.box_half[b]
+                    out = ti.max(ti.abs(loc) - half, 0.0)
+                    d = out.norm()
+                    if d < self.h:
+                        thick = 2.0 * ti.min(half[0], ti.min(half[1], half[2]))
+                        psi0, dpsi0 = self.wall_lookup(d)
+                        psi1, dpsi1 = self.wall_lookup(d + thick)
+                        nrm = ti.Vector([0.0, 0.0, 1.0])
+                        if d > 1e-9:
+                            nrm = rot @ (out * ti.math.sign(loc) / d)
+                        rho += psi0 - psi1
+                        grad += (dpsi0 - dpsi1) * nrm
         if pi[2] < self.h:
             psi, dpsi = self.wall_lookup(pi[2])
             rho += psi
@@ -408,39 +444,65 @@ class ParticleSolver:
             self.v[i] = v
             self.p[i] = self.x[i] + v * dt
 
+    @ti.func
+    def linear_cell(self, c):
+        return (c[0] * self.grid_dims[1] + c[1]) * self.grid_dims[2] + c[2]
+
+    @ti.func
+    def start_of(self, c):
+        return self.cell_start[ti.min(ti.max(c, self.cell_range[0]), self.cell_range[1] + 1)]
+
     @ti.kernel
     def _build_neighbors(self):
-        # Serial binning keeps every cell's particles in index order, so the neighbour
-        # lists, and with them every floating-point sum, do not depend on threads.
+        # Serial counting sort: every cell's particles stay in index order, so the
+        # neighbour lists, and with them every floating-point sum, do not depend on threads.
+        for i in range(self.n[None]):
+            self.particle_cell[i] = self.linear_cell(self.cell_of(self.p[i]))
         ti.loop_config(serialize=True)
         for i in range(self.n[None]):
-            c = self.cell_of(self.p[i])
-            k = self.cell_count[c]
-            if k < self.cell_capacity:
-                self.cell_items[c, k] = i
-                self.cell_count[c] = k + 1
-            else:
-                self.overflow[None] += 1
+            c = self.particle_cell[i]
+            self.cell_count[c] += 1
+            if i == 0:
+                self.cell_range[0] = c
+                self.cell_range[1] = c
+            self.cell_range[0] = ti.min(self.cell_range[0], c)
+            self.cell_range[1] = ti.max(self.cell_range[1], c)
+        # Offsets only over the occupied range; lookups outside it clamp to its ends
+        # (start_of), where the offsets are 0 and n.
+        self.cell_start[self.cell_range[0]] = 0
+        ti.loop_config(serialize=True)
+        for c in range(self.cell_range[0], self.cell_range[1] + 1):
+            self.cell_start[c + 1] = self.cell_start[c] + self.cell_count[c]
+        ti.loop_config(serialize=True)
+        for k in range(self.n[None]):
+            i = self.n[None] - 1 - k  # each cell fills from its end, so backwards keeps index order
+            c = self.particle_cell[i]
+            self.cell_count[c] -= 1  # and the counts return to zero for the next substep
+            self.sorted_ids[self.cell_start[c] + self.cell_count[c]] = i
         s2 = self.search * self.search
+        nz = self.grid_dims[2]
         for i in range(self.n[None]):
             pi = self.p[i]
             ci = self.cell_of(pi)
+            z0 = ti.max(ci[2] - 1, 0)
+            z1 = ti.min(ci[2] + 1, nz - 1)
             cnt = 0
-            for off in ti.static(ti.grouped(ti.ndrange((-1, 2), (-1, 2), (-1, 2)))):
-                c = ci + off
-                if 0 <= c[0] < self.grid_dims[0] and 0 <= c[1] < self.grid_dims[1] and 0 <= c[2] < self.grid_dims[2]:
-                    for k in range(self.cell_count[c]):
-                        j = self.cell_items[c, k]
+            for off in ti.static(ti.grouped(ti.ndrange((-1, 2), (-1, 2)))):
+                x = ci[0] + off[0]
+                y = ci[1] + off[1]
+                if 0 <= x < self.grid_dims[0] and 0 <= y < self.grid_dims[1]:
+                    col = (x * self.grid_dims[1] + y) * nz
+                    for k in range(self.start_of(col + z0), self.start_of(col + z1 + 1)):
+                        j = self.sorted_ids[k]
                         if j != i:
                             r = pi - self.p[j]
                             if r.dot(r) < s2:
                                 if cnt < self.max_neighbors:
                                     self.nbr[i, cnt] = j
                                     cnt += 1
+                                else:
+                                    self.overflow[None] += 1
             self.nbr_count[i] = cnt
-        # Empty the cells that were used, instead of clearing the whole grid.
-        for i in range(self.n[None]):
-            self.cell_count[self.cell_of(self.p[i])] = 0
 
     @ti.kernel
     def _compute_lambda(self):
@@ -453,22 +515,22 @@ class ParticleSolver:
                 rho_w, grad_w = self.wall_density(pi)
                 rho = self.poly6(0.0) + rho_w
                 self.grad_wall[i] = grad_w / self.rho0
-                grad_i = self.grad_wall[i]
-                sum_sq = 0.0
+                # Sums of unscaled kernel gradients; 1 / rho0 is applied once at the end.
+                grad_sum = ti.Vector([0.0, 0.0, 0.0])
+                sq_sum = 0.0
                 for k in range(self.nbr_count[i]):
                     j = self.nbr[i, k]
                     r = pi - self.p[j]
                     r2 = r.dot(r)
-                    w = self.poly6(r2)
-                    gw = self.spiky_grad(r, ti.sqrt(r2))
                     wj = 1.0
                     if self.material[j] != FLUID:
                         wj = sd
-                    rho += wj * w
-                    g = wj * gw / self.rho0
-                    grad_i += g
-                    sum_sq += self.inv_mass[j] * g.dot(g)
-                sum_sq += self.inv_mass[i] * grad_i.dot(grad_i)
+                    rho += wj * self.poly6(r2)
+                    g = wj * self.spiky_grad(r, ti.sqrt(r2))
+                    grad_sum += g
+                    sq_sum += self.inv_mass[j] * g.dot(g)
+                grad_i = self.grad_wall[i] + grad_sum / self.rho0
+                sum_sq = sq_sum / (self.rho0 * self.rho0) + self.inv_mass[i] * grad_i.dot(grad_i)
                 # Unilateral: a deficient neighbourhood (free surface) is not pulled in,
                 # which would be the tensile instability; cohesion is a separate term.
                 c = ti.max(rho / self.rho0 - 1.0, 0.0)
@@ -482,6 +544,7 @@ class ParticleSolver:
         sd = self.settings.solid_density_scale
         scorr_k = self.settings.scorr_k / self.rest_stiffness
         inv_rho0 = 1.0 / self.rho0
+        inv_w_dq = 1.0 / self.poly6_dq
         d0 = self.contact
         for i in range(self.n[None]):
             pi = self.p[i]
@@ -490,17 +553,20 @@ class ParticleSolver:
             dens = ti.Vector([0.0, 0.0, 0.0])
             contact = ti.Vector([0.0, 0.0, 0.0])
             n_contacts = 0
+            lam_i = self.lam[i]
+            fluid_sum = ti.Vector([0.0, 0.0, 0.0])  # fluid pairs, scaled by 1 / rho0 at the end
             if mi == FLUID:  # the walls' share of grad_i C_i; walls do not move
-                dens += self.lam[i] * self.grad_wall[i]
+                dens += lam_i * self.grad_wall[i]
             for k in range(self.nbr_count[i]):
                 j = self.nbr[i, k]
                 mj = self.material[j]
                 r = pi - self.p[j]
-                rn = r.norm()
+                r2 = r.dot(r)
+                rn = ti.sqrt(r2)
                 if mi == FLUID and mj == FLUID:
-                    ratio = self.poly6(rn * rn) / self.poly6_dq
+                    ratio = self.poly6(r2) * inv_w_dq
                     scorr = -scorr_k * ratio**self.settings.scorr_n
-                    dens += (self.lam[i] + self.lam[j] + scorr) * self.spiky_grad(r, rn) * inv_rho0
+                    fluid_sum += (lam_i + self.lam[j] + scorr) * self.spiky_grad(r, rn)
                 else:
                     if mi == FLUID:  # C_i's gradient with respect to p_i, solid neighbour j
                         dens += wi * sd * self.lam[i] * self.spiky_grad(r, rn) * inv_rho0
@@ -522,7 +588,7 @@ class ParticleSolver:
                         n_contacts += 1
             if n_contacts > 0:
                 contact *= self.settings.sor / n_contacts
-            self.dp[i] = dens + contact
+            self.dp[i] = dens + fluid_sum * inv_rho0 + contact
 
     @ti.kernel
     def _apply_dp(self):
@@ -560,51 +626,54 @@ class ParticleSolver:
             if self.material[i] != FLUID:
                 mu_s = self.settings.shape_friction_static
                 mu_k = self.settings.shape_friction_kinetic
-            for b in range(self.n_boxes[None]):
-                sh = self.box_shape[b]
+            for sh in range(self.n_shapes_f[None]):
+                # The previous pose's sphere is within max_speed * dt of this one.
+                if (pi - self.shape_centre[sh]).norm() > self.shape_radius[sh] + 2.0 * r:
+                    continue
                 rot = self.shape_R[sh]
                 tr = self.shape_t[sh]
-                c = self.box_center[b]
-                hb = self.box_half[b] + r
-                loc = rot.transpose() @ (pi - tr) - c
-                if abs(loc[0]) < hb[0] and abs(loc[1]) < hb[1] and abs(loc[2]) < hb[2]:
-                    # Leave through the face the particle came from, judged in the box's
-                    # previous pose: a thin wall can then never be crossed.
-                    prev = self.shape_R_prev[sh].transpose() @ (xi - self.shape_t_prev[sh]) - c
-                    axis = 0
-                    best = -1e9
-                    for a in ti.static(range(3)):
-                        out = abs(prev[a]) - hb[a]
-                        if out > best:
-                            best = out
-                            axis = a
-                    side = 1.0
-                    if best > -1e-6:
+                for b in range(self.shape_box_start[sh], self.shape_box_start[sh] + self.shape_box_count[sh]):
+                    c = self.box_center[b]
+                    hb = self.box_half[b] + r
+                    loc = rot.transpose() @ (pi - tr) - c
+                    if abs(loc[0]) < hb[0] and abs(loc[1]) < hb[1] and abs(loc[2]) < hb[2]:
+                        # Leave through the face the particle came from, judged in the box's
+                        # previous pose: a thin wall can then never be crossed.
+                        prev = self.shape_R_prev[sh].transpose() @ (xi - self.shape_t_prev[sh]) - c
+                        axis = 0
+                        best = -1e9
                         for a in ti.static(range(3)):
-                            if a == axis and prev[a] < 0:
-                                side = -1.0
-                    else:  # it was already inside: shortest way out
-                        least = 1e9
-                        for a in ti.static(range(3)):
-                            pen_a = hb[a] - abs(loc[a])
-                            if pen_a < least:
-                                least = pen_a
+                            out = abs(prev[a]) - hb[a]
+                            if out > best:
+                                best = out
                                 axis = a
+                        side = 1.0
+                        if best > -1e-6:
+                            for a in ti.static(range(3)):
+                                if a == axis and prev[a] < 0:
+                                    side = -1.0
+                        else:  # it was already inside: shortest way out
+                            least = 1e9
+                            for a in ti.static(range(3)):
+                                pen_a = hb[a] - abs(loc[a])
+                                if pen_a < least:
+                                    least = pen_a
+                                    axis = a
+                            for a in ti.static(range(3)):
+                                if a == axis and loc[a] < 0:
+                                    side = -1.0
+                        e = ti.Vector([0.0, 0.0, 0.0])
                         for a in ti.static(range(3)):
-                            if a == axis and loc[a] < 0:
-                                side = -1.0
-                    e = ti.Vector([0.0, 0.0, 0.0])
-                    for a in ti.static(range(3)):
-                        if a == axis:
-                            loc[a] = side * hb[a]
-                            e[a] = side
-                    new = tr + rot @ (c + loc)
-                    pen = (new - pi).norm()
-                    normal = rot @ e
-                    moved = new - (self.shape_t_prev[sh] + self.shape_R_prev[sh] @ (c + loc))
-                    rel = (new - xi) - moved
-                    new -= self.friction(rel, normal, pen, mu_s, mu_k)
-                    pi = new
+                            if a == axis:
+                                loc[a] = side * hb[a]
+                                e[a] = side
+                        new = tr + rot @ (c + loc)
+                        pen = (new - pi).norm()
+                        normal = rot @ e
+                        moved = new - (self.shape_t_prev[sh] + self.shape_R_prev[sh] @ (c + loc))
+                        rel = (new - xi) - moved
+                        new -= self.friction(rel, normal, pen, mu_s, mu_k)
+                        pi = new
             if pi[2] < r:  # the table, z = 0
                 pen = r - pi[2]
                 pi[2] = r

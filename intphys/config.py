@@ -56,7 +56,9 @@ class ScaleParams:
         _positive(self.frames_per_trajectory, f"{key}.frames_per_trajectory")
         _positive(self.frame_dt_s, f"{key}.frame_dt_s")
         if not 0 < self.particle_count_scale <= 1:
-            raise ConfigError(f"{key}.particle_count_scale: expected a number in (0, 1], got {self.particle_count_scale}")
+            raise ConfigError(
+                f"{key}.particle_count_scale: expected a number in (0, 1], got {self.particle_count_scale}"
+            )
         if not self.settings:
             raise ConfigError(f"{key}.settings: expected at least one setting")
         if len(set(self.settings)) != len(self.settings):
@@ -145,9 +147,9 @@ class GranularPushActions:
 @dataclass(frozen=True)
 class FluidPourScene:
     particle_spacing: float
+    """Rest distance of particles at particle_count_scale 1 (scene units)."""
     settle_s: float
     """Simulated seconds before the first stored frame, shapes at rest."""
-    """Rest distance of particles at particle_count_scale 1 (scene units)."""
     robot_origin_cm: tuple[float, float, float]
     """Robot-frame point (cm) that maps to the world origin (table centre)."""
     domain_min: tuple[float, float, float]
@@ -233,8 +235,17 @@ class SolverParams:
         _positive(self.iterations, f"{key}.iterations")
         for name in ("kernel_radius_spacings", "contact_distance_spacings", "cfl", "max_speed_units_per_s", "sor"):
             _positive(getattr(self, name), f"{key}.{name}")
-        for name in ("lambda_relaxation", "scorr_k", "xsph_viscosity", "cohesion", "friction_static",
-                     "friction_kinetic", "shape_friction_static", "shape_friction_kinetic", "damping_per_s"):
+        for name in (
+            "lambda_relaxation",
+            "scorr_k",
+            "xsph_viscosity",
+            "cohesion",
+            "friction_static",
+            "friction_kinetic",
+            "shape_friction_static",
+            "shape_friction_kinetic",
+            "damping_per_s",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{key}.{name}: expected a number >= 0, got {getattr(self, name)}")
         if self.cfl > 1:
@@ -348,7 +359,9 @@ def _validate_scenes(p: Params) -> None:
         if scene == "FluidPour":
             _ordered(sc.actions.tilt_deg, f"{key}.actions.tilt_deg")
             if sc.actions.tilt_deg[0] < 0 or sc.actions.tilt_deg[1] > 180:
-                raise ConfigError(f"{key}.actions.tilt_deg: expected a range within [0, 180], got {list(sc.actions.tilt_deg)}")
+                raise ConfigError(
+                    f"{key}.actions.tilt_deg: expected a range within [0, 180], got {list(sc.actions.tilt_deg)}"
+                )
             _ordered(sc.actions.tilt_segment_s, f"{key}.actions.tilt_segment_s", positive=True)
         if scene == "GranularPush":
             a = sc.actions
@@ -406,7 +419,9 @@ def _type_name(tp: Any) -> str:
         args = get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_type_name(args[0])}"
-        return f"a list of {len(args)} numbers" if all(a in (int, float) for a in args) else f"a list of {len(args)} items"
+        return (
+            f"a list of {len(args)} numbers" if all(a in (int, float) for a in args) else f"a list of {len(args)} items"
+        )
     if origin is dict:
         return "a mapping"
     if dataclasses.is_dataclass(tp):
@@ -452,7 +467,7 @@ def _convert(tp: Any, value: Any, key: str) -> Any:
             return tuple(_convert(args[0], v, f"{key}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{key}: expected {_type_name(tp)}, got {len(value)} items: {list(value)!r}")
-        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(_convert(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")

@@ -39,10 +39,11 @@ split:
 scenes:
   FluidPour:
     particle_spacing: 0.033         # fluid rest spacing at particle_count_scale 1
-    robot_origin_cm: [-2.91, 3.25, 0.0]  # robot-frame point at the world origin (robot y is height)
-    domain_min: [-1.6, -1.6, 0.0]   # simulation box; z = 0 is the table top
-    domain_max: [1.6, 1.6, 3.4]
-    table_size_xy: [3.2, 3.2]
+    robot_origin_cm: [-10.41, -10.5, 0.0]  # robot-frame point at the world origin (robot y is height)
+    container_centre_xy: [0.4, 0.0] # the receiving container, ahead of the cup's lip
+    domain_min: [-2.4, -1.6, 0.0]   # simulation box; z = 0 is the table top
+    domain_max: [2.4, 1.6, 4.4]
+    table_size_xy: [4.8, 3.2]
     settle_s: 0.4
     settings:                       # the paper's supplementary table (X2 Y2 Z2 cup; X1 Y1 Z1 container)
       Env1: {cup_size_xyz: [0.53, 0.53, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 5125}
@@ -50,12 +51,12 @@ scenes:
       Env3: {cup_size_xyz: [0.81, 0.53, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 6125}
       Env4: {cup_size_xyz: [0.81, 0.81, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 5375}
       Extrapolate: {cup_size_xyz: [0.81, 0.81, 1.24], container_size_xyz: [1.35, 1.35, 0.74], water_particles: 7625}
-    actions:                        # cup centre ranges as the paper's robot action table (cm, robot frame)
+    actions:                        # the cup's pouring lip: ranges of the paper's robot action table (cm, robot frame)
       cup_x_cm: [-29.11, -12.66]
       cup_y_cm: [42.0, 60.0]
       cup_z_cm: [-7.78, 7.78]
-      tilt_deg: [0.0, 115.0]        # tilt about world y, towards +x (the container)
-      tilt_segment_s: [0.5, 1.2]    # duration of one tilt forward or back
+      tilt_deg: [0.0, 115.0]        # tilt about world y through the lip, towards +x
+      tilt_segment_s: [0.5, 1.0]    # duration of one tilt forward or back
   FluidCubeShake:
     particle_spacing: 0.055
     robot_origin_cm: [19.5, 0.0, -0.25]

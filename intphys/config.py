@@ -112,7 +112,7 @@ class GranularPushSetting:
 @dataclass(frozen=True)
 class FluidPourActions:
     cup_x_cm: tuple[float, float]
-    """Robot-frame ranges of the cup's centre, as the paper's action table (y is height)."""
+    """Robot-frame ranges of the cup's pouring lip, as the paper's action table (y is height)."""
     cup_y_cm: tuple[float, float]
     cup_z_cm: tuple[float, float]
     tilt_deg: tuple[float, float]
@@ -152,6 +152,8 @@ class FluidPourScene:
     """Simulated seconds before the first stored frame, shapes at rest."""
     robot_origin_cm: tuple[float, float, float]
     """Robot-frame point (cm) that maps to the world origin (table centre)."""
+    container_centre_xy: tuple[float, float]
+    """Where the receiving container stands (its jet lands ahead of the cup's lip)."""
     domain_min: tuple[float, float, float]
     domain_max: tuple[float, float, float]
     table_size_xy: tuple[float, float]

@@ -341,13 +341,19 @@ def test_scale_with_no_settings(tmp_path):
         ("simulate.workers", "two", "simulate.workers: expected an integer, got 'two'"),
         ("simulate.workers", 2.0, "simulate.workers: expected an integer, got 2.0"),
         ("seed", "0", "seed: expected an integer, got '0'"),
-        ("scenes.FluidPour.settings.Env1.water_particles", 5125.5,
-         "scenes.FluidPour.settings.Env1.water_particles: expected an integer, got 5125.5"),
+        (
+            "scenes.FluidPour.settings.Env1.water_particles",
+            5125.5,
+            "scenes.FluidPour.settings.Env1.water_particles: expected an integer, got 5125.5",
+        ),
         ("units.cm_per_unit", "25 cm", "units.cm_per_unit: expected a number, got '25 cm'"),
         ("simulate.solver", [1, 2], "simulate.solver: expected a mapping, got [1, 2]"),
         ("scenes.FluidPour.settings", [1], "scenes.FluidPour.settings: expected a mapping, got [1]"),
-        ("scenes.FluidPour.actions.cup_x_cm", -20.0,
-         "scenes.FluidPour.actions.cup_x_cm: expected a list of 2 numbers, got -20.0"),
+        (
+            "scenes.FluidPour.actions.cup_x_cm",
+            -20.0,
+            "scenes.FluidPour.actions.cup_x_cm: expected a list of 2 numbers, got -20.0",
+        ),
         ("scales.tiny.settings", "Env1", "scales.tiny.settings: expected a list of one of"),
     ],
 )
@@ -360,14 +366,26 @@ def test_wrong_type(tmp_path, dotted, value, expected):
 @pytest.mark.parametrize(
     ("dotted", "value", "expected"),
     [
-        ("scenes.FluidPour.settings.Env1.cup_size_xyz", [0.53, 0.53],
-         "scenes.FluidPour.settings.Env1.cup_size_xyz: expected a list of 3 numbers, got 2 items: [0.53, 0.53]"),
-        ("scenes.FluidCubeShake.settings.Env2.container_size_xy", [0.88, 1.32, 1.0],
-         "scenes.FluidCubeShake.settings.Env2.container_size_xy: expected a list of 2 numbers, got 3 items"),
-        ("scenes.GranularPush.actions.push_region_xy", [-2.0, 2.0],
-         "scenes.GranularPush.actions.push_region_xy: expected a list of 4 numbers, got 2 items"),
-        ("scenes.FluidPour.settings.Env1.cup_size_xyz", [0.53, "wide", 1.24],
-         "scenes.FluidPour.settings.Env1.cup_size_xyz[1]: expected a number, got 'wide'"),
+        (
+            "scenes.FluidPour.settings.Env1.cup_size_xyz",
+            [0.53, 0.53],
+            "scenes.FluidPour.settings.Env1.cup_size_xyz: expected a list of 3 numbers, got 2 items: [0.53, 0.53]",
+        ),
+        (
+            "scenes.FluidCubeShake.settings.Env2.container_size_xy",
+            [0.88, 1.32, 1.0],
+            "scenes.FluidCubeShake.settings.Env2.container_size_xy: expected a list of 2 numbers, got 3 items",
+        ),
+        (
+            "scenes.GranularPush.actions.push_region_xy",
+            [-2.0, 2.0],
+            "scenes.GranularPush.actions.push_region_xy: expected a list of 4 numbers, got 2 items",
+        ),
+        (
+            "scenes.FluidPour.settings.Env1.cup_size_xyz",
+            [0.53, "wide", 1.24],
+            "scenes.FluidPour.settings.Env1.cup_size_xyz[1]: expected a number, got 'wide'",
+        ),
     ],
 )
 def test_list_of_wrong_length_or_items(tmp_path, dotted, value, expected):
@@ -382,8 +400,10 @@ def test_list_of_wrong_length_or_items(tmp_path, dotted, value, expected):
         ("scales.default.frame_dt_s", "scales.default.frame_dt_s: expected a number, got True"),
         ("simulate.workers", "simulate.workers: expected an integer, got True"),
         ("split.train_fraction", "split.train_fraction: expected a number, got True"),
-        ("scenes.FluidPour.settings.Env1.cup_size_xyz",
-         "scenes.FluidPour.settings.Env1.cup_size_xyz: expected a list of 3 numbers, got True"),
+        (
+            "scenes.FluidPour.settings.Env1.cup_size_xyz",
+            "scenes.FluidPour.settings.Env1.cup_size_xyz: expected a list of 3 numbers, got True",
+        ),
     ],
 )
 def test_bool_where_a_number_is_expected(tmp_path, dotted, expected):
@@ -418,34 +438,61 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
     [
         ("simulate.workers", 0, "simulate.workers: expected a number > 0, got 0"),
         ("simulate.threads_per_worker", -1, "simulate.threads_per_worker: expected a number > 0, got -1"),
-        ("scales.tiny.trajectories_per_setting", -1,
-         "scales.tiny.trajectories_per_setting: expected a number > 0, got -1"),
+        (
+            "scales.tiny.trajectories_per_setting",
+            -1,
+            "scales.tiny.trajectories_per_setting: expected a number > 0, got -1",
+        ),
         ("scales.paper.frames_per_trajectory", 0, "scales.paper.frames_per_trajectory: expected a number > 0, got 0"),
         ("scales.default.frame_dt_s", 0.0, "scales.default.frame_dt_s: expected a number > 0, got 0.0"),
-        ("scenes.FluidPour.settings.Env1.water_particles", 0,
-         "scenes.FluidPour.settings.Env1.water_particles: expected a number > 0, got 0"),
-        ("scenes.FluidCubeShake.settings.Env3.cubes", 0,
-         "scenes.FluidCubeShake.settings.Env3.cubes: expected a number > 0, got 0"),
-        ("scenes.GranularPush.settings.Env4.granular_particles", -9261,
-         "scenes.GranularPush.settings.Env4.granular_particles: expected a number > 0, got -9261"),
+        (
+            "scenes.FluidPour.settings.Env1.water_particles",
+            0,
+            "scenes.FluidPour.settings.Env1.water_particles: expected a number > 0, got 0",
+        ),
+        (
+            "scenes.FluidCubeShake.settings.Env3.cubes",
+            0,
+            "scenes.FluidCubeShake.settings.Env3.cubes: expected a number > 0, got 0",
+        ),
+        (
+            "scenes.GranularPush.settings.Env4.granular_particles",
+            -9261,
+            "scenes.GranularPush.settings.Env4.granular_particles: expected a number > 0, got -9261",
+        ),
         ("scenes.FluidPour.particle_spacing", 0.0, "scenes.FluidPour.particle_spacing: expected a number > 0, got 0.0"),
         ("simulate.solver.iterations", 0, "simulate.solver.iterations: expected a number > 0, got 0"),
         ("simulate.solver.xsph_viscosity", -0.05, "simulate.solver.xsph_viscosity: expected a number >= 0, got -0.05"),
         ("simulate.solver.cfl", 1.5, "simulate.solver.cfl: expected a number in (0, 1], got 1.5"),
         ("seed", -1, "seed: expected an integer >= 0, got -1"),
-        ("scales.tiny.particle_count_scale", 1.5,
-         "scales.tiny.particle_count_scale: expected a number in (0, 1], got 1.5"),
-        ("scales.tiny.particle_count_scale", 0.0,
-         "scales.tiny.particle_count_scale: expected a number in (0, 1], got 0.0"),
+        (
+            "scales.tiny.particle_count_scale",
+            1.5,
+            "scales.tiny.particle_count_scale: expected a number in (0, 1], got 1.5",
+        ),
+        (
+            "scales.tiny.particle_count_scale",
+            0.0,
+            "scales.tiny.particle_count_scale: expected a number in (0, 1], got 0.0",
+        ),
         ("split.train_fraction", 1.0, "split.train_fraction: expected a number in (0, 1), got 1.0"),
         ("split.train_fraction", 0.0, "split.train_fraction: expected a number in (0, 1), got 0.0"),
         ("scenes.FluidPour.settle_s", -0.1, "scenes.FluidPour.settle_s: expected a number >= 0, got -0.1"),
-        ("scenes.GranularPush.domain_min", [-2.5, -2.5, 0.5],
-         "scenes.GranularPush.domain_min: z must be 0 (the table top), got 0.5"),
-        ("scenes.FluidPour.actions.tilt_deg", [0.0, 200.0],
-         "scenes.FluidPour.actions.tilt_deg: expected a range within [0, 180], got [0.0, 200.0]"),
-        ("scenes.FluidCubeShake.actions.segment_s", [0.8, 0.35],
-         "scenes.FluidCubeShake.actions.segment_s: expected [min, max] with 0 < min <= max, got [0.8, 0.35]"),
+        (
+            "scenes.GranularPush.domain_min",
+            [-2.5, -2.5, 0.5],
+            "scenes.GranularPush.domain_min: z must be 0 (the table top), got 0.5",
+        ),
+        (
+            "scenes.FluidPour.actions.tilt_deg",
+            [0.0, 200.0],
+            "scenes.FluidPour.actions.tilt_deg: expected a range within [0, 180], got [0.0, 200.0]",
+        ),
+        (
+            "scenes.FluidCubeShake.actions.segment_s",
+            [0.8, 0.35],
+            "scenes.FluidCubeShake.actions.segment_s: expected [min, max] with 0 < min <= max, got [0.8, 0.35]",
+        ),
     ],
 )
 def test_impossible_value(tmp_path, dotted, value, expected):
@@ -567,10 +614,14 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("split", "split: missing (expected a mapping)"),
         ("simulate.arch", "simulate.arch: missing (expected one of 'cpu', 'gpu')"),
         ("simulate.solver.cfl", "simulate.solver.cfl: missing (expected a number)"),
-        ("scenes.FluidCubeShake.container_height",
-         "scenes.FluidCubeShake.container_height: missing (expected a number)"),
-        ("scenes.FluidPour.settings.Env3.cup_size_xyz",
-         "scenes.FluidPour.settings.Env3.cup_size_xyz: missing (expected a list of 3 numbers)"),
+        (
+            "scenes.FluidCubeShake.container_height",
+            "scenes.FluidCubeShake.container_height: missing (expected a number)",
+        ),
+        (
+            "scenes.FluidPour.settings.Env3.cup_size_xyz",
+            "scenes.FluidPour.settings.Env3.cup_size_xyz: missing (expected a list of 3 numbers)",
+        ),
         ("scales.tiny.settings", "scales.tiny.settings: missing (expected a list of one of"),
     ],
 )

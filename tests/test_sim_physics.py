@@ -229,3 +229,24 @@ def test_granular_pile_settles_to_angle_of_repose(taichi_cpu, params):
     assert np.median(v) < 0.05  # settled
     angle = repose_angle_deg(x, s)
     assert 20 <= angle <= 45, angle
+
+
+def test_tilting_cup_pours_from_its_rim_into_the_container(taichi_cpu, params):
+    from intphys.sim.scenes import PourController, build_fluid_pour
+
+    rng = np.random.default_rng(3)
+    scene = build_fluid_pour(params, "Env1", rng)
+    c = scene.controller
+    # Upright while settling, then tilt to 110 degrees over 0.8 s and hold.
+    scene.controller = PourController(c.lip, scene.attrs["cup_size_xyz"], 0.3, [(1.1, math.radians(110))])
+    solver = make_solver(params, "FluidPour")
+    traj = simulate(scene, solver, 13, 0.25, 0.3, params)
+    cup_size = scene.attrs["cup_size_xyz"]
+    container = scene.attrs["container_size_xyz"]
+    x = traj.positions
+    in_cup0 = in_open_box_interior(x[0], cup_size, WALL, traj.shape_poses[0][2])
+    assert in_cup0.all()  # the water starts in the cup
+    in_container = in_open_box_interior(x[-1], container, WALL, traj.shape_poses[-1][1])
+    assert in_container.mean() > 0.6, in_container.mean()
+    for f in range(len(x)):
+        assert not in_boxes(x[f], traj.boxes, traj.shape_poses[f]).any(), f

@@ -176,12 +176,22 @@ def world_to_robot(p: np.ndarray, origin_cm: tuple[float, float, float], cm_per_
 
 # --- FluidPour ----------------------------------------------------------------------------
 class PourController(Controller):
-    """The cup stays at its random position and tilts back and forth about world y."""
+    """The cup tilts back and forth about world y, pivoting on its pouring lip (the
+    middle of its top +x edge), which stays at its random position: water leaves over
+    the lip instead of being flung from a swinging rim."""
 
-    def __init__(self, centre: np.ndarray, cup_height: float, start: float, knots: list[tuple[float, float]]):
+    def __init__(
+        self,
+        lip: np.ndarray,
+        cup_size: tuple[float, float, float],
+        start: float,
+        knots: list[tuple[float, float]],
+        container_xy: tuple[float, float] = (0.0, 0.0),
+    ):
         self.n_shapes = 3
-        self.centre = centre
-        self.half_h = 0.5 * cup_height
+        self.container_xy = container_xy
+        self.lip = np.asarray(lip, float)
+        self.lip_local = np.array([0.5 * cup_size[0], 0.0, cup_size[2]])  # in the cup's frame
         self.start = start
         self.knots = knots  # (time, angle) after start; smoothstep between knots
 
@@ -196,12 +206,13 @@ class PourController(Controller):
     def poses(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         R = np.stack([np.eye(3)] * 3)
         tr = np.zeros((3, 3))
+        tr[1, :2] = self.container_xy
         R[2] = rot_y(self.tilt(t))
-        tr[2] = self.centre - R[2] @ np.array([0.0, 0.0, self.half_h])  # pivot at the cup's centre
+        tr[2] = self.lip - R[2] @ self.lip_local
         return R, tr
 
     def action(self, t: float) -> np.ndarray:
-        return np.array([*self.centre, self.tilt(t)])
+        return np.array([*self.lip, self.tilt(t)])
 
 
 def build_fluid_pour(p: Params, setting: str, rng: np.random.Generator) -> Scene:
@@ -213,33 +224,33 @@ def build_fluid_pour(p: Params, setting: str, rng: np.random.Generator) -> Scene
     n_water = max(int(round(st.water_particles * scale.particle_count_scale)), 1)
     a = sc.actions
     cm = p.units.cm_per_unit
-    centre = robot_to_world(
+    lip = robot_to_world(
         np.array([rng.uniform(*a.cup_x_cm), rng.uniform(*a.cup_y_cm), rng.uniform(*a.cup_z_cm)]), sc.robot_origin_cm, cm
     )
     cup = st.cup_size_xyz
     boxes = np.concatenate([open_box(1, st.container_size_xyz, t), open_box(2, cup, t)])
     # Water starts in the upright cup: its frame's origin is the outer bottom centre.
-    bottom = centre - np.array([0.0, 0.0, 0.5 * cup[2]])
+    bottom = lip - np.array([0.5 * cup[0], 0.0, cup[2]])
     lo = bottom + np.array([-0.5 * cup[0] + t, -0.5 * cup[1] + t, t])
     hi = bottom + np.array([0.5 * cup[0] - t, 0.5 * cup[1] - t, cup[2]])
     water = fill_box(lo, hi, n_water, s, rng)
 
+    # Random back-and-forth tilting: each forward move tilts further by a random step,
+    # each backward move returns part of the way, so the water pours out in bouts.
     lo_deg, hi_deg = a.tilt_deg
-    knots, time, angle = [], p.scenes.FluidPour.settle_s, math.radians(lo_deg)
+    span = hi_deg - lo_deg
+    knots, time, angle = [], sc.settle_s, lo_deg
     end = sc.settle_s + scale.frames_per_trajectory * scale.frame_dt_s + 1.0
     forward = True
     while time < end:
         time += rng.uniform(*a.tilt_segment_s)
-        span = hi_deg - lo_deg
-        cur = math.degrees(angle)
         if forward:
-            target = rng.uniform(max(cur, lo_deg + 0.5 * span), hi_deg)
+            angle = min(hi_deg, angle + rng.uniform(0.3, 0.6) * span)
         else:
-            target = rng.uniform(lo_deg, max(lo_deg, cur - 0.3 * span))
-        angle = math.radians(target)
-        knots.append((time, angle))
+            angle = max(lo_deg, angle - rng.uniform(0.05, 0.2) * span)
+        knots.append((time, math.radians(angle)))
         forward = not forward
-    ctrl = PourController(centre, cup[2], sc.settle_s, knots)
+    ctrl = PourController(lip, cup, sc.settle_s, knots, container_xy=sc.container_centre_xy)
     spts, sidx = box_surface_points(boxes, p.simulate.shape_point_spacing)
     tpts = table_points(sc.table_size_xy, p.simulate.table_point_spacing)
     n = len(water)
@@ -256,7 +267,7 @@ def build_fluid_pour(p: Params, setting: str, rng: np.random.Generator) -> Scene
         shape_points=np.concatenate([tpts, spts]),
         shape_point_index=np.concatenate([np.zeros(len(tpts), int), sidx]),
         controller=ctrl,
-        action_names=["cup_x", "cup_y", "cup_z", "tilt_rad"],
+        action_names=["lip_x", "lip_y", "lip_z", "tilt_rad"],
         attrs={"cup_size_xyz": list(cup), "container_size_xyz": list(st.container_size_xyz), "water_particles": n},
     )
 

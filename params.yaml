@@ -110,7 +110,7 @@ simulate:
   shape_point_spacing: 0.08         # points sampled on shape surfaces (the dynamics model's known states)
   table_point_spacing: 0.2
   solver:
-    iterations: 3                   # constraint iterations per substep
+    iterations: 2                   # constraint iterations per substep (density error < 1% on average, README)
     kernel_radius_spacings: 1.7     # SPH support h
     lambda_relaxation: 0.01         # PBF eq. 11 epsilon, relative to the rest stiffness
     scorr_k: 0.001                  # artificial pressure (PBF eq. 13), relative to the rest lambda

@@ -250,3 +250,49 @@ def test_tilting_cup_pours_from_its_rim_into_the_container(taichi_cpu, params):
     assert in_container.mean() > 0.6, in_container.mean()
     for f in range(len(x)):
         assert not in_boxes(x[f], traj.boxes, traj.shape_poses[f]).any(), f
+
+
+class _Lowering(StaticController):
+    """A board that comes down onto the table over one second."""
+
+    def poses(self, t):
+        R, tr = super().poses(t)
+        tr[1, 2] = max(0.0, 0.5 * (1.0 - t))
+        return R, tr
+
+
+def test_board_lowered_onto_grains_squeezes_them_out(taichi_cpu, params):
+    s = 0.08
+    rng = np.random.default_rng(0)
+    grains = np.column_stack([rng.uniform(-0.2, 0.2, 30), rng.uniform(-0.03, 0.03, 30), np.full(30, s / 2)])
+    board = np.array([[1, 0.0, 0.0, 0.2, 0.3, 0.03, 0.2]])
+    ctrl = _Lowering(np.stack([np.eye(3)] * 2), np.zeros((2, 3)))
+    scene = Scene(
+        "Board",
+        "test",
+        s,
+        grains,
+        np.full(30, GRANULAR),
+        np.full(30, -1),
+        np.ones(30),
+        ["table", "pusher"],
+        board,
+        np.zeros((0, 3)),
+        np.zeros(0, int),
+        ctrl,
+        [],
+    )
+    solver = ParticleSolver(
+        dataclasses.replace(solver_settings(params, "GranularPush"), spacing=s),
+        30,
+        1,
+        1,
+        2,
+        (-1.0, -1.0, 0.0),
+        (1.0, 1.0, 1.0),
+        fluid=False,
+    )
+    traj = simulate(scene, solver, 61, 1 / 40, 0.0, params)  # frames close enough to catch a pinch
+    for f in range(len(traj.positions)):
+        assert not in_boxes(traj.positions[f], board, traj.shape_poses[f]).any(), f
+    assert traj.positions[..., 2].min() > 0.99 * s / 2

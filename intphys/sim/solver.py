@@ -20,8 +20,6 @@ order, and rigid-body sums run serially per body, so a run is bit-repeatable for
 given thread count and input, with no atomics on floats.
 """
 
-from __future__ import annotations
-
 import math
 from dataclasses import dataclass
 
@@ -126,6 +124,7 @@ class ParticleSolver:
         self.cell_start = ti.field(ti.i32, self.n_cells + 1)
         self.particle_cell = ti.field(ti.i32, n)
         self.sorted_ids = ti.field(ti.i32, n)
+        self.sorted_p = ti.Vector.field(3, ti.f32, n)  # positions in sorted order: runs stream
         self.cell_range = ti.field(ti.i32, 2)  # the lowest and highest occupied linear cell
         self.overflow = ti.field(ti.i32, ())  # neighbours that did not fit
 
@@ -136,7 +135,6 @@ class ParticleSolver:
         ns = max(max_shapes, 1)
         self.box_center = ti.Vector.field(3, ti.f32, nb)
         self.box_half = ti.Vector.field(3, ti.f32, nb)
-        self.box_shape = ti.field(ti.i32, nb)
         self.shape_R = ti.Matrix.field(3, 3, ti.f32, ns)
         self.shape_t = ti.Vector.field(3, ti.f32, ns)
         self.shape_R_prev = ti.Matrix.field(3, 3, ti.f32, ns)
@@ -268,7 +266,6 @@ class ParticleSolver:
             raise ValueError(f"boxes: {len(boxes)} exceed the allocated {nb}")
         bx = np.zeros((nb, 7), np.float32)
         bx[: len(boxes)] = boxes
-        self.box_shape.from_numpy(bx[:, 0].astype(np.int32))
         self.box_center.from_numpy(bx[:, 1:4])
         self.box_half.from_numpy(bx[:, 4:7])
         self.n_boxes[None] = len(boxes)
@@ -302,14 +299,23 @@ class ParticleSolver:
 
     def set_shape_poses(self, R: np.ndarray, t: np.ndarray) -> None:
         """Move the kinematic shapes to their pose at the end of the next substep."""
-        self.shape_R_prev.from_numpy(self._R_np)
-        self.shape_t_prev.from_numpy(self._t_np)
         self._R_np[: len(R)] = R
         self._t_np[: len(t)] = t
-        self.shape_R.from_numpy(self._R_np)
-        self.shape_t.from_numpy(self._t_np)
         centres = np.einsum("sij,sj->si", self._R_np, self._local_sphere[:, :3]) + self._t_np
-        self.shape_centre.from_numpy(centres.astype(np.float32))
+        # One array, one launch: this runs every substep.
+        packed = np.concatenate([self._R_np.reshape(-1, 9), self._t_np, centres], axis=1).astype(np.float32)
+        self._upload_poses(packed)
+
+    @ti.kernel
+    def _upload_poses(self, packed: ti.types.ndarray()):
+        for sh in range(self.shape_R.shape[0]):
+            self.shape_R_prev[sh] = self.shape_R[sh]
+            self.shape_t_prev[sh] = self.shape_t[sh]
+            for a, b in ti.static(ti.ndrange(3, 3)):
+                self.shape_R[sh][a, b] = packed[sh, 3 * a + b]
+            for a in ti.static(range(3)):
+                self.shape_t[sh][a] = packed[sh, 9 + a]
+                self.shape_centre[sh][a] = packed[sh, 12 + a]
 
     def step(self, dt: float) -> None:
         """One substep of length ``dt`` seconds (PBF Algorithm 1)."""
@@ -479,10 +485,13 @@ class ParticleSolver:
             c = self.particle_cell[i]
             self.cell_count[c] -= 1  # and the counts return to zero for the next substep
             self.sorted_ids[self.cell_start[c] + self.cell_count[c]] = i
+        for k in range(self.n[None]):
+            self.sorted_p[k] = self.p[self.sorted_ids[k]]
         s2 = self.search * self.search
         nz = self.grid_dims[2]
-        for i in range(self.n[None]):
-            pi = self.p[i]
+        for m in range(self.n[None]):
+            i = self.sorted_ids[m]  # in cell order, so consecutive queries share cells in cache
+            pi = self.sorted_p[m]
             ci = self.cell_of(pi)
             z0 = ti.max(ci[2] - 1, 0)
             z1 = ti.min(ci[2] + 1, nz - 1)
@@ -493,10 +502,10 @@ class ParticleSolver:
                 if 0 <= x < self.grid_dims[0] and 0 <= y < self.grid_dims[1]:
                     col = (x * self.grid_dims[1] + y) * nz
                     for k in range(self.start_of(col + z0), self.start_of(col + z1 + 1)):
-                        j = self.sorted_ids[k]
-                        if j != i:
-                            r = pi - self.p[j]
-                            if r.dot(r) < s2:
+                        r = pi - self.sorted_p[k]
+                        if r.dot(r) < s2:
+                            j = self.sorted_ids[k]
+                            if j != i:
                                 if cnt < self.max_neighbors:
                                     self.nbr[i, cnt] = j
                                     cnt += 1
@@ -668,6 +677,23 @@ class ParticleSolver:
                                 loc[a] = side * hb[a]
                                 e[a] = side
                         new = tr + rot @ (c + loc)
+                        if new[2] < r - 1e-6:
+                            # That face would put it under the table (a board lowered onto a
+                            # grain): squeeze it out through the nearest face that does not.
+                            loc0 = rot.transpose() @ (pi - tr) - c
+                            least = 1e9
+                            for a in ti.static(range(3)):
+                                for sgn in ti.static((-1.0, 1.0)):
+                                    cand = loc0
+                                    cand[a] = sgn * hb[a]
+                                    w = tr + rot @ (c + cand)
+                                    d = (cand - loc0).norm()
+                                    if w[2] >= r - 1e-6 and d < least:
+                                        least = d
+                                        loc = cand
+                                        e = ti.Vector([0.0, 0.0, 0.0])
+                                        e[a] = sgn
+                            new = tr + rot @ (c + loc)
                         pen = (new - pi).norm()
                         normal = rot @ e
                         moved = new - (self.shape_t_prev[sh] + self.shape_R_prev[sh] @ (c + loc))

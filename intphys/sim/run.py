@@ -116,7 +116,6 @@ def simulate(
     shape_pts = np.zeros((frames, m, 3), np.float32)
     poses = np.zeros((frames, ctrl.n_shapes, 4, 4), np.float32)
     actions = np.zeros((frames, len(scene.action_names)), np.float32)
-    max_density = 0.0
     # Shape k's points move with shape k's pose.
     idx = scene.shape_point_index
 
@@ -129,21 +128,16 @@ def simulate(
         poses[f] = pose_matrices(Rf, tf)
         actions[f] = ctrl.action(t)
 
-    k = 0
-    for step in range(n_settle + (frames - 1) * n_sub):
-        if step == n_settle:
-            record(0, k * dt, solver.positions())
-        elif step > n_settle and (step - n_settle) % n_sub == 0:
-            record((step - n_settle) // n_sub, k * dt, solver.positions())
-        t0 = k * dt
+    total = n_settle + (frames - 1) * n_sub
+    for step in range(total):
+        if step >= n_settle and (step - n_settle) % n_sub == 0:
+            record((step - n_settle) // n_sub, step * dt, solver.positions())
+        t0 = step * dt
         if t0 >= ctrl.plan_time:  # only a planning policy reads the particles back
             ctrl.observe(t0, solver.positions())
         solver.set_shape_poses(*ctrl.poses(t0 + dt))
         solver.step(dt)
-        k += 1
-        if scene.material[0] == 0 and step % 16 == 0:
-            max_density = max(max_density, float(solver.fluid_density()[scene.material == 0].max()))
-    record(frames - 1, k * dt, solver.positions())
+    record(frames - 1, total * dt, solver.positions())
     if not np.isfinite(positions).all():
         raise FloatingPointError(f"{scene.name} {scene.setting}: the simulation produced non-finite positions")
     attrs = {

@@ -145,14 +145,13 @@ class ParticleSolver:
         self.shape_radius = ti.field(ti.f32, ns)
         self.shape_box_start = ti.field(ti.i32, ns)  # each shape's boxes are contiguous
         self.shape_box_count = ti.field(ti.i32, ns)
-        self.n_shapes_f = ti.field(ti.i32, ())
+        self.n_shapes = ti.field(ti.i32, ())
         self._local_sphere = np.zeros((ns, 4), np.float32)
 
         self.n = ti.field(ti.i32, ())
         self.n_bodies = ti.field(ti.i32, ())
         self.n_boxes = ti.field(ti.i32, ())
         self.dt = ti.field(ti.f32, ())
-        self.n_shapes = 0
         self._R_np = np.zeros((0, 3, 3), np.float32)
         self._t_np = np.zeros((0, 3), np.float32)
 
@@ -288,8 +287,7 @@ class ParticleSolver:
         self.shape_radius.from_numpy(self._local_sphere[:, 3].copy())
         self.shape_box_start.from_numpy(starts)
         self.shape_box_count.from_numpy(counts)
-        self.n_shapes_f[None] = len(shape_t)
-        self.n_shapes = len(shape_t)
+        self.n_shapes[None] = len(shape_t)
         self._R_np = np.zeros((self.shape_R.shape[0], 3, 3), np.float32)
         self._t_np = np.zeros((self.shape_R.shape[0], 3), np.float32)
         self._R_np[:] = np.eye(3, dtype=np.float32)
@@ -392,7 +390,7 @@ class ParticleSolver:
         thinnest extent is the slab thickness)."""
         rho = 0.0
         grad = ti.Vector([0.0, 0.0, 0.0])
-        for sh in range(self.n_shapes_f[None]):
+        for sh in range(self.n_shapes[None]):
             if (pi - self.shape_centre[sh]).norm() < self.shape_radius[sh] + self.h:
                 rot = self.shape_R[sh]
                 loc0 = rot.transpose() @ (pi - self.shape_t[sh])
@@ -635,7 +633,7 @@ class ParticleSolver:
             if self.material[i] != FLUID:
                 mu_s = self.settings.shape_friction_static
                 mu_k = self.settings.shape_friction_kinetic
-            for sh in range(self.n_shapes_f[None]):
+            for sh in range(self.n_shapes[None]):
                 # The previous pose's sphere is within max_speed * dt of this one.
                 if (pi - self.shape_centre[sh]).norm() > self.shape_radius[sh] + 2.0 * r:
                     continue

@@ -6,11 +6,12 @@ import json
 import logging
 import os
 import signal
-import sys
 from pathlib import Path
 from typing import Any
 
 from intphys.config import ConfigError, Params, load_params
+
+log = logging.getLogger("intphys")
 
 
 def setup_logging() -> None:
@@ -18,11 +19,11 @@ def setup_logging() -> None:
 
 
 def load_or_exit(path: str | Path) -> Params:
-    """Load params; on a bad file print the error and exit 2 before any work."""
+    """Load params; on a bad file log the error and exit 2 before any work."""
     try:
         return load_params(path)
     except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
+        log.error("%s", e)
         raise SystemExit(2) from None
 
 

@@ -296,3 +296,13 @@ def test_board_lowered_onto_grains_squeezes_them_out(taichi_cpu, params):
     for f in range(len(traj.positions)):
         assert not in_boxes(traj.positions[f], board, traj.shape_poses[f]).any(), f
     assert traj.positions[..., 2].min() > 0.99 * s / 2
+
+
+def test_robot_frame_round_trip():
+    from intphys.sim.scenes import robot_to_world, world_to_robot
+
+    origin = (-10.41, -10.5, 0.0)
+    p_cm = np.array([-20.0, 50.0, 3.0])
+    w = robot_to_world(p_cm, origin, 25.0)
+    np.testing.assert_allclose(world_to_robot(w, origin, 25.0), p_cm)
+    assert w[2] == pytest.approx((50.0 + 10.5) / 25.0)  # the robot's y is the world's height

@@ -95,7 +95,3 @@ def write_array(group: zarr.Group, name: str, data: np.ndarray, chunks: tuple[in
         name, shape=data.shape, dtype=data.dtype, chunks=chunks or data.shape or (1,), overwrite=False
     )
     arr[...] = data
-
-
-def trajectory_ids(root: zarr.Group) -> list[str]:
-    return sorted(root["trajectories"].group_keys())

@@ -18,7 +18,7 @@ from intphys.config import SCENES, Params  # noqa: E402
 from intphys.io.stores import atomic_store  # noqa: E402
 from intphys.sim.metrics import trajectory_metrics  # noqa: E402
 from intphys.sim.run import init_taichi, make_solver, plan_trajectories, simulate_trajectory  # noqa: E402
-from intphys.sim.store import read_trajectory, write_trajectory  # noqa: E402
+from intphys.sim.store import write_trajectory  # noqa: E402
 
 log = logging.getLogger("simulate")
 
@@ -71,9 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         try:
             for (traj_id, setting, split), traj in zip(jobs, results, strict=False):
                 write_trajectory(root, traj_id, traj, setting, split)
-                per_traj[f"{traj_id:06d}"] = trajectory_metrics(
-                    read_trajectory(root, traj_id), p.simulate.wall_thickness
-                )
+                per_traj[f"{traj_id:06d}"] = trajectory_metrics(traj.as_record(), p.simulate.wall_thickness)
                 bar.update()
         finally:
             bar.close()

@@ -100,6 +100,21 @@ class Trajectory:
     actions: np.ndarray  # (F, A) float32
     attrs: dict = field(default_factory=dict)
 
+    def as_record(self) -> dict:
+        """The arrays under the store's keys, as ``intphys.sim.store.read_trajectory``
+        returns them (without the setting and split, which the store adds)."""
+        return {
+            "particles/position": self.positions,
+            "particles/material": self.material,
+            "particles/instance": self.instance,
+            "shapes/position": self.shape_points,
+            "shapes/shape_index": self.shape_point_index,
+            "shapes/pose": self.shape_poses,
+            "shapes/boxes": self.boxes,
+            "actions": self.actions,
+            "attrs": dict(self.attrs),
+        }
+
 
 def simulate(
     scene: Scene, solver: ParticleSolver, frames: int, frame_dt: float, settle_s: float, p: Params

@@ -10,22 +10,29 @@ import zarr
 from intphys.io.stores import open_store, write_array
 from intphys.sim.run import Trajectory
 
+KEYS = (
+    "particles/position",
+    "particles/material",
+    "particles/instance",
+    "shapes/position",
+    "shapes/shape_index",
+    "shapes/pose",
+    "shapes/boxes",
+    "actions",
+)
+PER_FRAME_CHUNKED = ("particles/position", "shapes/position")
+
 
 def write_trajectory(root: zarr.Group, traj_id: int, traj: Trajectory, setting: str, split: str) -> None:
     """One trajectory group per the contract; frames are chunked in blocks of 16."""
     g = root.create_group(f"trajectories/{traj_id:06d}")
     g.attrs.update({"setting": setting, "split": split, **traj.attrs})
-    f, n, _ = traj.positions.shape
-    fc = min(f, 16)
-    write_array(g, "particles/position", traj.positions.astype(np.float32), (fc, n, 3))
-    write_array(g, "particles/material", traj.material.astype(np.int8))
-    write_array(g, "particles/instance", traj.instance.astype(np.int16))
-    m = traj.shape_points.shape[1]
-    write_array(g, "shapes/position", traj.shape_points.astype(np.float32), (fc, m, 3))
-    write_array(g, "shapes/shape_index", traj.shape_point_index.astype(np.int16))
-    write_array(g, "shapes/pose", traj.shape_poses.astype(np.float32))
-    write_array(g, "shapes/boxes", traj.boxes.astype(np.float32))
-    write_array(g, "actions", traj.actions.astype(np.float32))
+    record = traj.as_record()
+    fc = min(traj.positions.shape[0], 16)
+    for key in KEYS:
+        data = np.ascontiguousarray(record[key])
+        chunks = (fc, *data.shape[1:]) if key in PER_FRAME_CHUNKED else None
+        write_array(g, key, data, chunks)
 
 
 def open_sim(path: str | Path, scene: str | None = None) -> zarr.Group:

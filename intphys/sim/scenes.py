@@ -133,6 +133,13 @@ def table_points(size_xy: tuple[float, float], spacing: float) -> np.ndarray:
     return np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], -1)
 
 
+def shape_samples(p: Params, table_size_xy: tuple[float, float], boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points of the table (shape 0) and of every box, with each point's shape."""
+    spts, sidx = box_surface_points(boxes, p.simulate.shape_point_spacing)
+    tpts = table_points(table_size_xy, p.simulate.table_point_spacing)
+    return np.concatenate([tpts, spts]), np.concatenate([np.zeros(len(tpts), int), sidx])
+
+
 def fill_box(lo: np.ndarray, hi: np.ndarray, count: int, spacing: float, rng: np.random.Generator) -> np.ndarray:
     """``count`` particles at rest density filling the box [lo, hi] from its bottom.
 
@@ -251,8 +258,7 @@ def build_fluid_pour(p: Params, setting: str, rng: np.random.Generator) -> Scene
         knots.append((time, math.radians(angle)))
         forward = not forward
     ctrl = PourController(lip, cup, sc.settle_s, knots, container_xy=sc.container_centre_xy)
-    spts, sidx = box_surface_points(boxes, p.simulate.shape_point_spacing)
-    tpts = table_points(sc.table_size_xy, p.simulate.table_point_spacing)
+    shape_points, shape_index = shape_samples(p, sc.table_size_xy, boxes)
     n = len(water)
     return Scene(
         name="FluidPour",
@@ -264,8 +270,8 @@ def build_fluid_pour(p: Params, setting: str, rng: np.random.Generator) -> Scene
         inv_mass=np.ones(n),
         shape_names=["table", "container", "cup"],
         boxes=boxes,
-        shape_points=np.concatenate([tpts, spts]),
-        shape_point_index=np.concatenate([np.zeros(len(tpts), int), sidx]),
+        shape_points=shape_points,
+        shape_point_index=shape_index,
         controller=ctrl,
         action_names=["lip_x", "lip_y", "lip_z", "tilt_rad"],
         attrs={"cup_size_xyz": list(cup), "container_size_xyz": list(st.container_size_xyz), "water_particles": n},
@@ -366,8 +372,7 @@ def build_fluid_cube_shake(p: Params, setting: str, rng: np.random.Generator) ->
         times.append(times[-1] + rng.uniform(*a.segment_s))
         pts.append(nxt)
     ctrl = ShakeController(np.array(times), np.array(pts), lo, hi)
-    spts, sidx = box_surface_points(boxes, p.simulate.shape_point_spacing)
-    tpts = table_points(sc.table_size_xy, p.simulate.table_point_spacing)
+    shape_points, shape_index = shape_samples(p, sc.table_size_xy, boxes)
     return Scene(
         name="FluidCubeShake",
         setting=setting,
@@ -378,8 +383,8 @@ def build_fluid_cube_shake(p: Params, setting: str, rng: np.random.Generator) ->
         inv_mass=inv_mass,
         shape_names=["table", "container"],
         boxes=boxes,
-        shape_points=np.concatenate([tpts, spts]),
-        shape_point_index=np.concatenate([np.zeros(len(tpts), int), sidx]),
+        shape_points=shape_points,
+        shape_point_index=shape_index,
         controller=ctrl,
         action_names=["container_x", "container_y"],
         attrs={
@@ -509,8 +514,7 @@ def build_granular_push(p: Params, setting: str, rng: np.random.Generator) -> Sc
     board = (bw * sc.pusher_width_scale, bt, bh)
     boxes = np.array([[1, 0.0, 0.0, 0.5 * board[2], 0.5 * board[0], 0.5 * board[1], 0.5 * board[2]]])
     ctrl = PushController(sc, board, column_top + sc.actions.lift_height, sc.settle_s, rng)
-    spts, sidx = box_surface_points(boxes, p.simulate.shape_point_spacing)
-    tpts = table_points(sc.table_size_xy, p.simulate.table_point_spacing)
+    shape_points, shape_index = shape_samples(p, sc.table_size_xy, boxes)
     return Scene(
         name="GranularPush",
         setting=setting,
@@ -521,8 +525,8 @@ def build_granular_push(p: Params, setting: str, rng: np.random.Generator) -> Sc
         inv_mass=np.ones(n),
         shape_names=["table", "pusher"],
         boxes=boxes,
-        shape_points=np.concatenate([tpts, spts]),
-        shape_point_index=np.concatenate([np.zeros(len(tpts), int), sidx]),
+        shape_points=shape_points,
+        shape_point_index=shape_index,
         controller=ctrl,
         action_names=["push_start_x", "push_start_y", "push_end_x", "push_end_y"],
         attrs={"granular_particles": n, "pusher_size_xyz": list(board)},

@@ -43,18 +43,6 @@ def open_sim(path: str | Path, scene: str | None = None) -> zarr.Group:
 def read_trajectory(root: zarr.Group, traj_id: str | int) -> dict[str, np.ndarray | dict]:
     key = traj_id if isinstance(traj_id, str) else f"{traj_id:06d}"
     g = root[f"trajectories/{key}"]
-    out: dict[str, np.ndarray | dict] = {
-        name: g[name][...]
-        for name in (
-            "particles/position",
-            "particles/material",
-            "particles/instance",
-            "shapes/position",
-            "shapes/shape_index",
-            "shapes/pose",
-            "shapes/boxes",
-            "actions",
-        )
-    }
+    out: dict[str, np.ndarray | dict] = {name: g[name][...] for name in KEYS}
     out["attrs"] = g.attrs.asdict()
     return out

@@ -113,7 +113,6 @@ class ParticleSolver:
         self.body = ti.field(ti.i32, n)
         self.inv_mass = ti.field(ti.f32, n)
         self.lam = ti.field(ti.f32, n)
-        self.density = ti.field(ti.f32, n)  # rho / rho0 of fluid particles, for checks
         self.grad_wall = ti.Vector.field(3, ti.f32, n)  # wall part of grad_i C_i
         self.nbr = ti.field(ti.i32, (n, max_neighbors))
         self.nbr_count = ti.field(ti.i32, n)
@@ -152,8 +151,8 @@ class ParticleSolver:
         self.n_bodies = ti.field(ti.i32, ())
         self.n_boxes = ti.field(ti.i32, ())
         self.dt = ti.field(ti.f32, ())
-        self._R_np = np.zeros((0, 3, 3), np.float32)
-        self._t_np = np.zeros((0, 3), np.float32)
+        self._R_np = np.zeros((ns, 3, 3), np.float32)  # host copies of the current poses
+        self._t_np = np.zeros((ns, 3), np.float32)
 
     # --- kernels evaluated on the host, for constants -----------------------------
     def _poly6_np(self, r2: float) -> float:
@@ -288,9 +287,8 @@ class ParticleSolver:
         self.shape_box_start.from_numpy(starts)
         self.shape_box_count.from_numpy(counts)
         self.n_shapes[None] = len(shape_t)
-        self._R_np = np.zeros((self.shape_R.shape[0], 3, 3), np.float32)
-        self._t_np = np.zeros((self.shape_R.shape[0], 3), np.float32)
         self._R_np[:] = np.eye(3, dtype=np.float32)
+        self._t_np[:] = 0.0
         self.set_shape_poses(shape_R, shape_t)
         self.set_shape_poses(shape_R, shape_t)  # prev == current: shapes at rest
         self.overflow[None] = 0
@@ -335,13 +333,6 @@ class ParticleSolver:
 
     def positions(self) -> np.ndarray:
         return self.x.to_numpy()[: self.n[None]]
-
-    def velocities(self) -> np.ndarray:
-        return self.v.to_numpy()[: self.n[None]]
-
-    def fluid_density(self) -> np.ndarray:
-        """rho / rho0 of every particle at the last iteration (meaningful for fluid)."""
-        return self.density.to_numpy()[: self.n[None]]
 
     # --- taichi functions ----------------------------------------------------------
     @ti.func
@@ -542,7 +533,6 @@ class ParticleSolver:
                 # which would be the tensile instability; cohesion is a separate term.
                 c = ti.max(rho / self.rho0 - 1.0, 0.0)
                 self.lam[i] = -c / (sum_sq + eps)
-                self.density[i] = rho / self.rho0
             else:
                 self.lam[i] = 0.0
 

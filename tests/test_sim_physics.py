@@ -306,3 +306,39 @@ def test_robot_frame_round_trip():
     w = robot_to_world(p_cm, origin, 25.0)
     np.testing.assert_allclose(world_to_robot(w, origin, 25.0), p_cm)
     assert w[2] == pytest.approx((50.0 + 10.5) / 25.0)  # the robot's y is the world's height
+
+
+class _RotatedSlide(StaticController):
+    """A board turned about z (as a planned push turns it) sliding through grains that
+    rest on the table; float32 round-off then puts its faces a hair off the table."""
+
+    def poses(self, t):
+        R, tr = super().poses(t)
+        a = 0.37
+        R[1] = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        tr[1] = np.array([-np.sin(a), np.cos(a), 0.0]) * (0.6 - 1.0 * t)
+        return R, tr
+
+
+def test_board_pushing_grains_on_the_table_never_launches_them(taichi_cpu, params):
+    # A grain met by the board's side face used to be "squeezed out" through its top
+    # (a rounding error read as "under the table"), and flew off at the speed limit.
+    s = 0.08
+    rng = np.random.default_rng(1)
+    n = 60
+    grains = np.column_stack([rng.uniform(-0.25, 0.25, n), rng.uniform(-0.25, 0.25, n), np.full(n, s / 2)])
+    board = np.array([[1, 0.0, 0.0, 0.2, 0.3, 0.03, 0.2]])
+    ctrl = _RotatedSlide(np.stack([np.eye(3)] * 2), np.zeros((2, 3)))
+    scene = Scene(
+        "Board", "test", s, grains, np.full(n, GRANULAR), np.full(n, -1), np.ones(n), ["table", "pusher"],
+        board, np.zeros((0, 3)), np.zeros(0, int), ctrl, [],
+    )  # fmt: skip
+    solver = ParticleSolver(
+        dataclasses.replace(solver_settings(params, "GranularPush"), spacing=s),
+        n, 1, 1, 2, (-1.5, -1.5, 0.0), (1.5, 1.5, 1.5), fluid=False,
+    )  # fmt: skip
+    traj = simulate(scene, solver, 31, 1 / 24, 0.0, params)
+    top = 0.4 + s  # the board's top face, plus one grain
+    assert traj.positions[..., 2].max() < top, traj.positions[..., 2].max()
+    moved = np.linalg.norm(traj.positions[-1] - traj.positions[0], axis=1)
+    assert (moved > s).sum() > 5  # the board did reach and push grains

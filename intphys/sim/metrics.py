@@ -42,4 +42,5 @@ def trajectory_metrics(traj: dict, wall: float) -> dict[str, float]:
     if (mat == GRANULAR).any():
         g = pos[:, mat == GRANULAR]
         out["granular_mean_displacement"] = float(np.linalg.norm(g[-1] - g[0], axis=-1).mean())
+        out["granular_max_height"] = float(g[..., 2].max())  # grains are never launched above the pile
     return out

@@ -665,9 +665,11 @@ class ParticleSolver:
                                 loc[a] = side * hb[a]
                                 e[a] = side
                         new = tr + rot @ (c + loc)
-                        if new[2] < r - 1e-6:
+                        if new[2] < 0.5 * r:
                             # That face would put it under the table (a board lowered onto a
                             # grain): squeeze it out through the nearest face that does not.
+                            # Half a radius of slack: a grain resting on the table sits at
+                            # z = r up to float32 round-off, and the table handles the rest.
                             loc0 = rot.transpose() @ (pi - tr) - c
                             least = 1e9
                             for a in ti.static(range(3)):
@@ -676,7 +678,7 @@ class ParticleSolver:
                                     cand[a] = sgn * hb[a]
                                     w = tr + rot @ (c + cand)
                                     d = (cand - loc0).norm()
-                                    if w[2] >= r - 1e-6 and d < least:
+                                    if w[2] >= 0.5 * r and d < least:
                                         least = d
                                         loc = cand
                                         e = ti.Vector([0.0, 0.0, 0.0])

@@ -30,3 +30,33 @@ stages:
       metrics:
         - metrics/simulate/${item}.json:
             cache: false
+
+  render:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/render.py --scene ${item} --params params.yaml --sim data/sim/${item}.zarr
+        --out data/render/${item}.zarr --metrics metrics/render/${item}.json --plots plots/render/${item}
+      deps:
+        - stages/render.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/io
+        - intphys/render
+        - data/sim/${item}.zarr
+      params:
+        - scale
+        - render
+        - scenes.${item}.table_size_xy
+      outs:
+        - data/render/${item}.zarr
+      metrics:
+        - metrics/render/${item}.json:
+            cache: false
+      plots:
+        - plots/render/${item}/mosaic.gif:
+            cache: false
+        - plots/render/${item}/masks.png:
+            cache: false

@@ -128,3 +128,38 @@ simulate:
     cfl: 0.5                        # substep = cfl * spacing / max speed
     max_speed_units_per_s: 6.0
     damping_per_s: 0.0
+
+render:
+  workers: 2                        # processes, one trajectory each at a time (one GL context each)
+  threads_per_worker: 1             # llvmpipe threads per worker (LP_NUM_THREADS)
+  views: 6
+  image_size: {tiny: 48, default: 64, paper: 128}   # square, pixels
+  cameras:                          # a ring around the table, looking at target; heights alternate
+    FluidPour: {target: [-0.2, 0.0, 1.3], radius: 5.0, heights: [2.6, 4.0], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
+    FluidCubeShake: {target: [0.0, 0.0, 0.3], radius: 2.6, heights: [3.2, 4.4], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
+    GranularPush: {target: [0.0, 0.0, 0.0], radius: 4.0, heights: [3.0, 4.2], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
+  appearance:                       # sRGB; hues far apart, so the colour prior separates them
+    background_rgb: [25, 25, 30]
+    table_rgb: [190, 190, 185]      # near grey: no colour range holds it
+    fluid_rgb: [40, 110, 230]       # blue
+    granular_rgb: [222, 140, 50]    # sand orange
+    shape_rgb: [150, 70, 200]       # violet: cups, containers, the pusher
+    cube_rgb: [[220, 40, 40], [50, 190, 60], [235, 215, 40]]   # red, green; yellow only in Extrapolate
+    ambient: 0.35
+    key_light: 3.0
+    fill_light: 1.0
+    fluid_surface: {cell_spacings: 0.5, smoothing_spacings: 0.4, level: 0.3}   # a lone drop: radius 0.62 spacings, its volume
+    granular_radius_spacings: 0.5
+    sphere_subdivisions: 0          # 20-triangle grains: 4x fewer triangles than 1, same masks
+  colour_prior:                     # OpenCV HSV (hue 0-179); a lower hue bound above the upper wraps
+    fluid: {hue: [95, 125], saturation: [80, 255], value: [40, 255]}
+    granular: {hue: [8, 21], saturation: [80, 255], value: [40, 255]}
+    shapes: {hue: [128, 150], saturation: [60, 255], value: [40, 255]}
+    cubes:
+      - {hue: [170, 6], saturation: [100, 255], value: [40, 255]}
+      - {hue: [45, 80], saturation: [80, 255], value: [40, 255]}
+      - {hue: [24, 38], saturation: [80, 255], value: [40, 255]}
+  preview:
+    trajectory: 0
+    frames: 4                       # rows of the rgb | mask | segmentation grid
+    gif_fps: 10.0

@@ -276,16 +276,182 @@ class SimulateParams:
 
 
 @dataclass(frozen=True)
+class CameraRigParams:
+    """Cameras evenly around the z axis through ``target``, looking at it."""
+
+    target: tuple[float, float, float]
+    radius: float
+    """Horizontal distance from the target."""
+    heights: tuple[float, ...]
+    """Camera heights above the table, cycled over the views (mixed elevations see
+    into containers and around occluders)."""
+    azimuth_offset_deg: float
+    """Azimuth of the first camera, from +x towards +y."""
+    fov_y_deg: float
+
+    def _validate(self, key: str) -> None:
+        _positive(self.radius, f"{key}.radius")
+        if not self.heights:
+            raise ConfigError(f"{key}.heights: expected at least one height")
+        for i, h in enumerate(self.heights):
+            if h <= self.target[2] - self.radius:
+                raise ConfigError(f"{key}.heights[{i}]: {h} looks at the target from below the table")
+        if not 0 < self.fov_y_deg < 180:
+            raise ConfigError(f"{key}.fov_y_deg: expected a number in (0, 180), got {self.fov_y_deg}")
+
+
+@dataclass(frozen=True)
+class FluidSurfaceParams:
+    """Water is drawn as the iso-surface of a smoothed particle density (marching cubes)."""
+
+    cell_spacings: float
+    """Grid cell, in particle spacings."""
+    smoothing_spacings: float
+    """Gaussian sigma, in particle spacings."""
+    level: float
+    """Iso-level, as a fraction of rest density. A lone particle's blob has radius
+    sigma * sqrt(2 ln(peak / level)), peak = (2 pi)^-1.5 / sigma^3 (sigma in spacings):
+    0.62 spacings, the radius of a drop of one particle's volume, at sigma 0.4, level 0.3."""
+
+    def _validate(self, key: str) -> None:
+        _positive(self.cell_spacings, f"{key}.cell_spacings")
+        _positive(self.smoothing_spacings, f"{key}.smoothing_spacings")
+        if not 0 < self.level < 1:
+            raise ConfigError(f"{key}.level: expected a number in (0, 1), got {self.level}")
+
+
+RGB = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class AppearanceParams:
+    """sRGB colours (0-255) chosen apart in hue, so the colour prior can tell them apart."""
+
+    background_rgb: RGB
+    table_rgb: RGB
+    fluid_rgb: RGB
+    granular_rgb: RGB
+    shape_rgb: RGB
+    """Cups, containers and the pusher."""
+    cube_rgb: tuple[RGB, ...]
+    """Cube k's colour; FluidCubeShake's Extrapolate has one more cube than any training
+    setting, so its last colour is never seen in training (as in the paper)."""
+    ambient: float
+    key_light: float
+    """Intensity of the light from above."""
+    fill_light: float
+    fluid_surface: FluidSurfaceParams
+    granular_radius_spacings: float
+    """Radius of a drawn grain, in particle spacings."""
+    sphere_subdivisions: int
+    """Icosphere subdivisions of a grain (0: 20 triangles; each step x4)."""
+
+    def _validate(self, key: str) -> None:
+        named = ("background_rgb", "table_rgb", "fluid_rgb", "granular_rgb", "shape_rgb")
+        colours = {n: getattr(self, n) for n in named}
+        colours.update({f"cube_rgb[{i}]": c for i, c in enumerate(self.cube_rgb)})
+        for name, c in colours.items():
+            if any(not 0 <= v <= 255 for v in c):
+                raise ConfigError(f"{key}.{name}: expected three integers in [0, 255], got {list(c)}")
+        for name in ("ambient", "key_light", "fill_light"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{key}.{name}: expected a number >= 0, got {getattr(self, name)}")
+        _positive(self.granular_radius_spacings, f"{key}.granular_radius_spacings")
+        if not 0 <= self.sphere_subdivisions <= 3:
+            got = self.sphere_subdivisions
+            raise ConfigError(f"{key}.sphere_subdivisions: expected an integer in [0, 3], got {got}")
+
+
+@dataclass(frozen=True)
+class HsvRange:
+    """OpenCV HSV bounds, inclusive: hue in [0, 179], saturation and value in [0, 255]."""
+
+    hue: tuple[int, int]
+    """A lower bound above the upper one wraps through 0 (reds)."""
+    saturation: tuple[int, int]
+    value: tuple[int, int]
+
+    def _validate(self, key: str) -> None:
+        if any(not 0 <= h <= 179 for h in self.hue):
+            raise ConfigError(f"{key}.hue: expected two integers in [0, 179], got {list(self.hue)}")
+        for name in ("saturation", "value"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi <= 255:
+                raise ConfigError(f"{key}.{name}: expected [min, max] with 0 <= min <= max <= 255, got {[lo, hi]}")
+
+
+@dataclass(frozen=True)
+class ColourPriorParams:
+    """The colour prior: a pixel takes the label of the range that holds it (fluid,
+    granular, shapes, cube k); one that no range holds is background."""
+
+    fluid: HsvRange
+    granular: HsvRange
+    shapes: HsvRange
+    cubes: tuple[HsvRange, ...]
+
+
+@dataclass(frozen=True)
+class PreviewParams:
+    trajectory: int
+    """Index (in store order) of the trajectory shown in the preview GIF."""
+    frames: int
+    """Frames in the rgb | mask | segmentation grid."""
+    gif_fps: float
+
+
+ScaleName = Literal["tiny", "default", "paper"]
+
+
+@dataclass(frozen=True)
+class RenderParams:
+    workers: int
+    """Worker processes, one trajectory each at a time (one GL context each)."""
+    threads_per_worker: int
+    """llvmpipe rasteriser threads per worker (LP_NUM_THREADS); ignored on a GPU."""
+    views: int
+    image_size: dict[ScaleName, int]
+    """Square image side in pixels, per scale."""
+    cameras: dict[SceneName, CameraRigParams]
+    appearance: AppearanceParams
+    colour_prior: ColourPriorParams
+    preview: PreviewParams
+
+    def _validate(self, key: str) -> None:
+        _positive(self.workers, f"{key}.workers")
+        _positive(self.threads_per_worker, f"{key}.threads_per_worker")
+        _positive(self.views, f"{key}.views")
+        for name in typing.get_args(ScaleName):
+            if name not in self.image_size:
+                raise ConfigError(f"{key}.image_size.{name}: missing (expected an integer)")
+            if self.image_size[name] < 8:
+                raise ConfigError(f"{key}.image_size.{name}: expected an integer >= 8, got {self.image_size[name]}")
+        for scene in SCENES:
+            if scene not in self.cameras:
+                raise ConfigError(f"{key}.cameras.{scene}: missing")
+        if len(self.appearance.cube_rgb) != len(self.colour_prior.cubes):
+            raise ConfigError(
+                f"{key}.colour_prior.cubes: {len(self.colour_prior.cubes)} ranges for "
+                f"{len(self.appearance.cube_rgb)} cube colours in {key}.appearance.cube_rgb"
+            )
+        _positive(self.preview.frames, f"{key}.preview.frames")
+        _positive(self.preview.gif_fps, f"{key}.preview.gif_fps")
+        if self.preview.trajectory < 0:
+            raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole params file; stages read ``scale_params`` and their own section."""
 
     scale: Literal["tiny", "default", "paper"]
     seed: int
-    scales: dict[Literal["tiny", "default", "paper"], ScaleParams]
+    scales: dict[ScaleName, ScaleParams]
     units: UnitsParams
     split: SplitParams
     scenes: ScenesParams
     simulate: SimulateParams
+    render: RenderParams
     source: str = field(default="params.yaml", compare=False)
 
     @property
@@ -298,6 +464,12 @@ class Params:
         if self.seed < 0:
             raise ConfigError(f"seed: expected an integer >= 0, got {self.seed}")
         _validate_scenes(self)
+        cubes = max(st.cubes for st in self.scenes.FluidCubeShake.settings.values())
+        if cubes > len(self.render.appearance.cube_rgb):
+            raise ConfigError(
+                f"render.appearance.cube_rgb: {len(self.render.appearance.cube_rgb)} colours, but "
+                f"scenes.FluidCubeShake.settings has up to {cubes} cubes"
+            )
 
 
 # --- scene checks that need several sections -----------------------------------------

@@ -1,8 +1,13 @@
-"""Shared fixtures: Taichi is initialised once per test session, on the CPU."""
+"""Shared fixtures: Taichi is initialised once per test session, on the CPU; the tiny
+pipeline is reproduced once per session, in a copy of the project."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,3 +35,36 @@ def at_scale(p: Params, **scale_fields) -> Params:
     scales = dict(p.scales)
     scales[p.scale] = dataclasses.replace(scales[p.scale], **scale_fields)
     return dataclasses.replace(p, scales=scales)
+
+
+def dvc_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env['PATH']}"
+    env["DVC_NO_ANALYTICS"] = "1"
+    return env
+
+
+def dvc(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    res = subprocess.run(
+        [str(Path(sys.executable).parent / "dvc"), *args], cwd=cwd, env=dvc_env(), capture_output=True, text=True
+    )
+    assert res.returncode == 0, f"dvc {' '.join(args)} failed:\n{res.stdout}\n{res.stderr}"
+    return res
+
+
+@pytest.fixture(scope="session")
+def tiny_repo(tmp_path_factory) -> Path:
+    """A copy of the project with scale: tiny, reproduced once."""
+    d = tmp_path_factory.mktemp("repo")
+    for name in ("intphys", "stages"):
+        shutil.copytree(REPO / name, d / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", ".dvcignore"):
+        shutil.copy(REPO / name, d / name)
+    (d / ".dvc").mkdir()
+    shutil.copy(REPO / ".dvc" / "config", d / ".dvc" / "config")
+    text = (REPO / "params.yaml").read_text()
+    assert "\nscale: default\n" in text
+    (d / "params.yaml").write_text(text.replace("\nscale: default\n", "\nscale: tiny\n"))
+    subprocess.run(["git", "init", "-q"], cwd=d, check=True)
+    dvc(d, "repro")
+    return d

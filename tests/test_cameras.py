@@ -50,7 +50,7 @@ def test_look_at_is_a_rigid_transform():
 
 def test_ring_of_cameras_all_see_the_target():
     target = np.array([0.0, 0.0, 0.4])
-    cams = ring_of_cameras(6, 3.0, 2.0, target, elevation_jitter=(0.0, 0.5))
+    cams = ring_of_cameras(6, 3.0, (2.0, 2.5), target, azimuth_offset_deg=15.0)
     K = intrinsics(40.0, 64, 64)
     for w2c in cams:
         uv, depth = project(target[None], w2c, K)

@@ -89,9 +89,16 @@ def open_store(path: str | Path, scene: str | None = None) -> zarr.Group:
     return root
 
 
-def write_array(group: zarr.Group, name: str, data: np.ndarray, chunks: tuple[int, ...] | None = None) -> None:
-    """Write ``data`` as array ``name`` (zstd-compressed, the zarr v3 default)."""
+def write_array(
+    group: zarr.Group,
+    name: str,
+    data: np.ndarray,
+    chunks: tuple[int, ...] | None = None,
+    shards: tuple[int, ...] | None = None,
+) -> None:
+    """Write ``data`` as array ``name`` (zstd-compressed, the zarr v3 default); with
+    ``shards``, chunks are packed into one file per shard."""
     arr = group.create_array(
-        name, shape=data.shape, dtype=data.dtype, chunks=chunks or data.shape or (1,), overwrite=False
+        name, shape=data.shape, dtype=data.dtype, chunks=chunks or data.shape or (1,), shards=shards, overwrite=False
     )
     arr[...] = data

@@ -66,16 +66,24 @@ def unproject(pixels: np.ndarray, depth: np.ndarray, world_to_camera: np.ndarray
 
 
 def ring_of_cameras(
-    n: int, radius: float, height: float, target: np.ndarray, elevation_jitter: tuple[float, ...] = ()
+    n: int, radius: float, heights: tuple[float, ...], target: np.ndarray, azimuth_offset_deg: float = 0.0
 ) -> np.ndarray:
     """world_to_camera (n, 4, 4) of ``n`` cameras evenly around the z axis through
-    ``target``, at ``radius`` from it horizontally and ``height`` above the table; an
-    optional per-camera height offset spreads their elevations (less occlusion)."""
+    ``target``, at ``radius`` from it horizontally, looking at it; camera k stands at
+    ``heights[k % len(heights)]`` above the table (mixed elevations: less occlusion)."""
+    target = np.asarray(target, float)
     out = []
     for k in range(n):
-        a = 2 * math.pi * k / n
-        dz = elevation_jitter[k % len(elevation_jitter)] if elevation_jitter else 0.0
-        eye = np.asarray(target, float) + [radius * math.cos(a), radius * math.sin(a), 0.0]
-        eye[2] = height + dz
+        a = math.radians(azimuth_offset_deg) + 2 * math.pi * k / n
+        eye = target + [radius * math.cos(a), radius * math.sin(a), 0.0]
+        eye[2] = heights[k % len(heights)]
         out.append(look_at(eye, target))
     return np.stack(out)
+
+
+def camera_rig(rig, views: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(world_to_camera (V, 4, 4), intrinsics (V, 3, 3)) of a ``CameraRigParams`` at a
+    square image ``size``, both float32 as the render store holds them."""
+    w2c = ring_of_cameras(views, rig.radius, rig.heights, rig.target, rig.azimuth_offset_deg)
+    K = np.stack([intrinsics(rig.fov_y_deg, size, size)] * views)
+    return w2c.astype(np.float32), K.astype(np.float32)

@@ -1,25 +1,15 @@
-"""Reading and writing ``data/sim/<Scene>.zarr`` (the simulate stage's data contract)."""
+"""Writing ``data/sim/<Scene>.zarr`` (the simulate stage's data contract); the readers
+live in ``intphys.io.sim`` so later stages need not import Taichi."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import zarr
 
-from intphys.io.stores import open_store, write_array
+from intphys.io.sim import KEYS, open_sim, read_trajectory
+from intphys.io.stores import write_array
 from intphys.sim.run import Trajectory
 
-KEYS = (
-    "particles/position",
-    "particles/material",
-    "particles/instance",
-    "shapes/position",
-    "shapes/shape_index",
-    "shapes/pose",
-    "shapes/boxes",
-    "actions",
-)
 PER_FRAME_CHUNKED = ("particles/position", "shapes/position")
 
 
@@ -35,14 +25,4 @@ def write_trajectory(root: zarr.Group, traj_id: int, traj: Trajectory, setting: 
         write_array(g, key, data, chunks)
 
 
-def open_sim(path: str | Path, scene: str | None = None) -> zarr.Group:
-    """The sim store, refused unless complete."""
-    return open_store(path, scene)
-
-
-def read_trajectory(root: zarr.Group, traj_id: str | int) -> dict[str, np.ndarray | dict]:
-    key = traj_id if isinstance(traj_id, str) else f"{traj_id:06d}"
-    g = root[f"trajectories/{key}"]
-    out: dict[str, np.ndarray | dict] = {name: g[name][...] for name in KEYS}
-    out["attrs"] = g.attrs.asdict()
-    return out
+__all__ = ["KEYS", "PER_FRAME_CHUNKED", "open_sim", "read_trajectory", "write_trajectory"]

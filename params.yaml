@@ -135,9 +135,9 @@ render:
   views: 6
   image_size: {tiny: 48, default: 64, paper: 128}   # square, pixels
   cameras:                          # a ring around the table, looking at target; heights alternate
-    FluidPour: {target: [-0.2, 0.0, 1.3], radius: 5.0, heights: [2.6, 4.0], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
+    FluidPour: {target: [-0.2, 0.0, 1.25], radius: 4.6, heights: [2.6, 4.0], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
     FluidCubeShake: {target: [0.0, 0.0, 0.3], radius: 2.6, heights: [3.2, 4.4], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
-    GranularPush: {target: [0.0, 0.0, 0.0], radius: 4.0, heights: [3.0, 4.2], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
+    GranularPush: {target: [0.0, 0.0, 0.0], radius: 3.5, heights: [2.8, 3.8], azimuth_offset_deg: 15.0, fov_y_deg: 45.0}
   appearance:                       # sRGB; hues far apart, so the colour prior separates them
     background_rgb: [25, 25, 30]
     table_rgb: [190, 190, 185]      # near grey: no colour range holds it

@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     plots = Path(args.plots)
     write_mosaic_gif(plots / "mosaic.gif", preview["rgb"], p.render.preview.gif_fps)
     write_mask_grid(plots / "masks.png", preview, p.render.preview.frames)
-    frames = sum(1 for _ in ids) * int(sim.attrs["frames"])
+    frames = len(ids) * int(sim.attrs["frames"])
     write_json(args.metrics, {"iou": iou_summary(counts), "trajectories": len(ids), "images": frames * len(w2c)})
     log.info("%s: done in %.1f s -> %s", args.scene, time.perf_counter() - start, args.out)
 

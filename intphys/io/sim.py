@@ -9,6 +9,9 @@ import zarr
 
 from intphys.io.stores import open_store
 
+# particles/material codes of the contract
+MATERIAL_FLUID, MATERIAL_RIGID, MATERIAL_GRANULAR = 0, 1, 2
+
 KEYS = (
     "particles/position",
     "particles/material",

@@ -11,12 +11,13 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import trimesh
 
 from intphys import labels as L
 from intphys.config import AppearanceParams
+from intphys.io.sim import MATERIAL_FLUID, MATERIAL_GRANULAR
 from intphys.render.geometry import cube_poses, cube_template, fluid_surface
 
-FLUID, RIGID, GRANULAR = 0, 1, 2  # particle materials of the sim store
 Z_NEAR, Z_FAR = 0.05, 100.0
 TABLE_THICKNESS = 0.1
 TABLE_DROP = 2e-3
@@ -52,7 +53,7 @@ class FrameRenderer:
     """Renders frames of one trajectory from fixed cameras.
 
     ``world_to_camera`` (V, 4, 4) and ``intrinsics`` (V, 3, 3) in the contract's
-    convention; ``traj`` is a sim-store record (``intphys.sim.store.read_trajectory``)."""
+    convention; ``traj`` is a sim-store record (``intphys.io.sim.read_trajectory``)."""
 
     def __init__(
         self,
@@ -73,8 +74,6 @@ class FrameRenderer:
 
         self.gl._platform.make_current()
         GL.glDisable(GL.GL_MULTISAMPLE)
-        import trimesh
-
         self._sphere = trimesh.creation.icosphere(subdivisions=look.sphere_subdivisions, radius=1.0)
         self._box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
 
@@ -102,17 +101,19 @@ class FrameRenderer:
         node = scene.add(pr.Mesh.from_trimesh(table, material=_material(pr, look.table_rgb)), pose=pose)
         self.labels[node] = L.BACKGROUND
 
-        # shapes: one node per box, posed by its shape's pose each frame
-        self.box_nodes = []
+        # shapes: one mesh per shape (its boxes merged: fewer draws), posed each frame
+        self.shape_nodes = []
         boxes = np.asarray(traj["shapes/boxes"], np.float64)
         shape_mat = _material(pr, look.shape_rgb)
-        for row in boxes:
-            mesh = pr.Mesh.from_trimesh(self._box_mesh(row[4:7]), material=shape_mat)
-            local = np.eye(4)
-            local[:3, 3] = row[1:4]
-            node = scene.add(mesh, pose=np.eye(4))
+        for shape in np.unique(boxes[:, 0]).astype(int):
+            parts = []
+            for row in boxes[boxes[:, 0] == shape]:
+                part = self._box_mesh(row[4:7])
+                part.apply_translation(row[1:4])
+                parts.append(part)
+            node = scene.add(pr.Mesh.from_trimesh(trimesh.util.concatenate(parts), material=shape_mat))
             self.labels[node] = L.SHAPE
-            self.box_nodes.append((node, int(row[0]), local))
+            self.shape_nodes.append((node, shape))
 
         # cubes: one box each, posed by a rigid fit of its lattice
         self.cube_nodes = []
@@ -139,8 +140,6 @@ class FrameRenderer:
         self.dynamic_nodes: list = []
 
     def _box_mesh(self, half):
-        import trimesh
-
         m = self._box.copy()
         m.apply_transform(np.diag([half[0], half[1], half[2], 1.0]))
         return trimesh.Trimesh(m.vertices, m.faces, process=False)
@@ -152,22 +151,20 @@ class FrameRenderer:
             self.labels.pop(node, None)
         self.dynamic_nodes = []
         poses = np.asarray(self.traj["shapes/pose"][f], np.float64)
-        for node, shape, local in self.box_nodes:
-            scene.set_pose(node, poses[shape] @ local)
+        for node, shape in self.shape_nodes:
+            scene.set_pose(node, poses[shape])
         x = np.asarray(self.traj["particles/position"][f], np.float64)
         if self.cube_nodes:
             for node, pose in zip(self.cube_nodes, cube_poses(x, self.instance, self.cube_lattice), strict=True):
                 scene.set_pose(node, pose)
-        water = x[self.material == FLUID]
+        water = x[self.material == MATERIAL_FLUID]
         if len(water):
             fs = look.fluid_surface
             v, faces, normals = fluid_surface(water, self.spacing, fs.cell_spacings, fs.smoothing_spacings, fs.level)
             if len(faces):
-                import trimesh
-
                 tm = trimesh.Trimesh(v, faces, vertex_normals=normals, process=False)
                 self._add_dynamic(pr.Mesh.from_trimesh(tm, material=_material(pr, look.fluid_rgb)), L.FLUID)
-        grains = x[self.material == GRANULAR]
+        grains = x[self.material == MATERIAL_GRANULAR]
         if len(grains):
             r = look.granular_radius_spacings * self.spacing
             tf = np.tile(np.diag([r, r, r, 1.0]), (len(grains), 1, 1))

@@ -9,6 +9,7 @@ import numpy as np
 
 from intphys import labels as L
 from intphys.config import Params
+from intphys.io.sim import MATERIAL_FLUID, MATERIAL_GRANULAR
 from intphys.render.cameras import camera_rig
 from intphys.render.colour_prior import colour_mask, iou_counts, prior_ranges
 
@@ -47,9 +48,9 @@ def trajectory_labels(traj: dict) -> list[int]:
     mat = np.asarray(traj["particles/material"])
     inst = np.asarray(traj["particles/instance"])
     out = [L.SHAPE]
-    if (mat == 0).any():
+    if (mat == MATERIAL_FLUID).any():
         out.append(L.FLUID)
-    if (mat == 2).any():
+    if (mat == MATERIAL_GRANULAR).any():
         out.append(L.GRANULAR)
     out += [L.cube_label(int(k)) for k in np.unique(inst[inst >= 0])]
     return sorted(out)

@@ -177,9 +177,14 @@ def test_same_inputs_same_bytes_for_any_worker_count(tiny_repo, renders, tmp_pat
 
 def test_interrupted_render_leaves_no_store(tiny_repo, tmp_path):
     out = tmp_path / "GranularPush.zarr"
+    # large images, so the stage is still running when the signal comes on a loaded machine
+    params = tmp_path / "params.yaml"
+    text = (tiny_repo / "params.yaml").read_text()
+    assert "image_size: {tiny: 48," in text
+    params.write_text(text.replace("image_size: {tiny: 48,", "image_size: {tiny: 320,"))
     cmd = [
         sys.executable, str(tiny_repo / "stages" / "render.py"), "--scene", "GranularPush",
-        "--params", str(tiny_repo / "params.yaml"), "--sim", str(tiny_repo / "data" / "sim" / "GranularPush.zarr"),
+        "--params", str(params), "--sim", str(tiny_repo / "data" / "sim" / "GranularPush.zarr"),
         "--out", str(out), "--metrics", str(tmp_path / "m.json"), "--plots", str(tmp_path / "plots"),
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)

@@ -23,10 +23,12 @@ from .conftest import REPO
 SCENE = "FluidCubeShake"
 
 
-def write_params(path: Path, **simulate) -> Path:
+def write_params(path: Path, frames: int | None = None, **simulate) -> Path:
     yaml = YAML()
     data = yaml.load((REPO / "params.yaml").read_text())
     data["scale"] = "tiny"
+    if frames is not None:
+        data["scales"]["tiny"]["frames_per_trajectory"] = frames
     for k, v in simulate.items():
         data["simulate"][k] = v
     with open(path, "w") as f:
@@ -167,28 +169,23 @@ def test_exception_mid_stage_leaves_no_store(tmp_path):
         "--metrics",
         str(tmp_path / "x.json"),
     ]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = subprocess.run(cmd(write_params(tmp_path / "short.yaml", workers=2)), capture_output=True, text=True)
     assert res.returncode != 0 and "disk full" in res.stderr
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "x.json").exists()
     assert not list(tmp_path.glob(".x.zarr.tmp-*"))
 
 
 def test_sigint_mid_stage_leaves_no_store_and_next_run_cleans_up(tmp_path):
-    params = write_params(tmp_path / "params.yaml", workers=2)
+    # long trajectories, so the stage is still running when the signal comes, however
+    # slowly this test's polling is scheduled on a loaded machine
+    params = write_params(tmp_path / "params.yaml", frames=400, workers=2)
     out = tmp_path / f"{SCENE}.zarr"
-    cmd = [
-        sys.executable,
-        str(REPO / "stages" / "simulate.py"),
-        "--scene",
-        SCENE,
-        "--params",
-        str(params),
-        "--out",
-        str(out),
-        "--metrics",
-        str(tmp_path / "m.json"),
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def cmd(p: Path) -> list[str]:
+        return [sys.executable, str(REPO / "stages" / "simulate.py"), "--scene", SCENE, "--params", str(p),
+                "--out", str(out), "--metrics", str(tmp_path / "m.json")]  # fmt: skip
+
+    proc = subprocess.Popen(cmd(params), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and not list(tmp_path.glob(f".{out.name}.tmp-*/trajectories")):
         time.sleep(0.05)
@@ -201,7 +198,7 @@ def test_sigint_mid_stage_leaves_no_store_and_next_run_cleans_up(tmp_path):
     # A writer killed outright leaves its temp behind; the next run removes it.
     stale = tmp_path / f".{out.name}.tmp-99999999"
     (stale / "trajectories").mkdir(parents=True)
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = subprocess.run(cmd(write_params(tmp_path / "short.yaml", workers=2)), capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert not stale.exists() and open_store(out).attrs["complete"] is True
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []

@@ -28,12 +28,14 @@ def load_or_exit(path: str | Path) -> Params:
 
 
 def interrupt_on_sigterm() -> None:
-    """Make SIGTERM unwind like Ctrl-C, so atomic writers clean up after themselves."""
+    """Make SIGTERM (and SIGINT, which a shell ignores in background jobs and Python then
+    leaves ignored) unwind like Ctrl-C, so atomic writers clean up after themselves."""
 
     def handler(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
 
 
 def write_json(path: str | Path, data: Any) -> None:

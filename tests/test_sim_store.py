@@ -169,7 +169,7 @@ def test_exception_mid_stage_leaves_no_store(tmp_path):
         "--metrics",
         str(tmp_path / "x.json"),
     ]
-    res = subprocess.run(cmd(write_params(tmp_path / "short.yaml", workers=2)), capture_output=True, text=True)
+    res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode != 0 and "disk full" in res.stderr
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "x.json").exists()
     assert not list(tmp_path.glob(".x.zarr.tmp-*"))

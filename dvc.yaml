@@ -60,3 +60,38 @@ stages:
             cache: false
         - plots/render/${item}/masks.png:
             cache: false
+
+  train_perception:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/train_perception.py --scene ${item} --params params.yaml --render data/render/${item}.zarr
+        --checkpoint models/perception/${item}.pt --metrics metrics/perception/${item}.json
+        --plots plots/perception/${item} --live dvclive/perception/${item}
+      deps:
+        - stages/train_perception.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/io
+        - intphys/perception
+        - intphys/render
+        - data/render/${item}.zarr
+      params:
+        - scale
+        - seed
+        - perception
+        - render.views
+      outs:
+        - models/perception/${item}.pt:
+            persist: true
+      metrics:
+        - metrics/perception/${item}.json:
+            cache: false
+      plots:
+        - plots/perception/${item}/reconstruction.png:
+            cache: false
+        - dvclive/perception/${item}/plots/metrics:
+            x: step
+            cache: false

@@ -163,3 +163,28 @@ render:
     trajectory: 0
     frames: 4                       # rows of the rgb | mask | segmentation grid
     gif_fps: 10.0
+
+perception:
+  device: auto                      # auto | cpu | cuda; resolved once at the start
+  threads: 2
+  input_views: [0, 1, 3, 4]         # conditioned on; views 2 and 5 (one low, one high) are the targets
+  encoder_weights: ""               # a local ResNet-34 state dict; empty: random initialisation
+  bounds:                           # xmin xmax ymin ymax zmin zmax: near and far planes of every ray;
+                                    # zmin well below the table top, so a ray that meets the table ends inside
+    FluidPour: [-2.4, 2.4, -1.6, 1.6, -0.3, 3.6]
+    FluidCubeShake: [-1.8, 1.8, -1.8, 1.8, -0.3, 1.4]
+    GranularPush: [-2.5, 2.5, -2.5, 2.5, -0.3, 1.0]
+  pe_frequencies: 6                 # pixelNeRF's positional encoding
+  pe_scale: 1.0
+  lr_factor: 0.2                    # reduce by 80% ...
+  lr_patience: 3                    # ... after 3 validation checks without improvement
+  label_loss_weight: 0.05
+  foreground_fraction: 0.5
+  val_frame_stride: 10
+  sizes:                            # Adam as the paper (1e-4 at paper scale); x0.2 after 3 stalled checks
+    tiny: {width: 32, blocks: 2, combine_block: 1, steps: 12, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, learning_rate: 5.0e-4,
+           val_every: 4, checkpoint_every: 4, eval_frames_per_trajectory: 1}
+    default: {width: 96, blocks: 4, combine_block: 2, steps: 1500, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, learning_rate: 5.0e-4,
+              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2}
+    paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, learning_rate: 1.0e-4,
+            val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10}

@@ -441,6 +441,98 @@ class RenderParams:
 
 
 @dataclass(frozen=True)
+class PerceptionSizeParams:
+    """Model size and training budget of the perception module at one scale."""
+
+    width: int
+    """Hidden width of the fully connected ResNet (paper: 512)."""
+    blocks: int
+    """ResNet blocks (paper: 5)."""
+    combine_block: int
+    """Features of the input views are mean-pooled after this many blocks (pixelNeRF: 3)."""
+    steps: int
+    """Optimiser steps."""
+    batch_frames: int
+    """Frames (scenes) per step; each is encoded from its input views."""
+    rays_per_frame: int
+    """Rays per frame, drawn from its target views (paper: 1024 per batch)."""
+    samples_per_ray: int
+    """Stratified samples per ray between the bounds (paper: 64)."""
+    learning_rate: float
+    """Adam's (paper: 1e-4; the CPU default's short run uses a larger one)."""
+    val_every: int
+    """Steps between validation checks (and learning-rate decisions)."""
+    checkpoint_every: int
+    eval_frames_per_trajectory: int
+    """Frames per test trajectory whose held-out views are rendered for the metrics."""
+
+    def _validate(self, key: str) -> None:
+        for name in ("width", "blocks", "steps", "batch_frames", "rays_per_frame", "samples_per_ray",
+                     "learning_rate", "val_every", "checkpoint_every", "eval_frames_per_trajectory"):  # fmt: skip
+            _positive(getattr(self, name), f"{key}.{name}")
+        if not 1 <= self.combine_block <= self.blocks:
+            got = self.combine_block
+            raise ConfigError(f"{key}.combine_block: expected an integer in [1, blocks={self.blocks}], got {got}")
+
+
+@dataclass(frozen=True)
+class PerceptionParams:
+    device: Literal["cpu", "cuda", "auto"]
+    """auto: cuda when available; resolved once, at the start of the stage."""
+    threads: int
+    """torch CPU threads."""
+    input_views: tuple[int, ...]
+    """Views the model is conditioned on; the others are the targets of the loss and of
+    the held-out-view metrics."""
+    encoder_weights: str
+    """A local file of ResNet-34 weights (torchvision's state dict); empty: random
+    initialisation. Nothing is ever downloaded."""
+    bounds: dict[SceneName, tuple[float, float, float, float, float, float]]
+    """xmin, xmax, ymin, ymax, zmin, zmax of the rendered volume; rays are sampled
+    between where they enter and leave it (the near and far planes)."""
+    pe_frequencies: int
+    """Positional-encoding octaves (pixelNeRF: 6)."""
+    pe_scale: float
+    """Scene units to the encoding's unit (pixelNeRF's freq_factor)."""
+    lr_factor: float
+    """Learning rate times this when validation stalls (paper: reduce by 80%)."""
+    lr_patience: int
+    """Validation checks without improvement before the reduction (paper: 3)."""
+    label_loss_weight: float
+    """Weight of the rendered-label cross-entropy against the masks."""
+    foreground_fraction: float
+    """Share of each frame's rays drawn from pixels whose mask is not background."""
+    val_frame_stride: int
+    """Every this-many-th frame of the training trajectories is held out for validation."""
+    sizes: dict[ScaleName, PerceptionSizeParams]
+
+    def _validate(self, key: str) -> None:
+        _positive(self.threads, f"{key}.threads")
+        if not self.input_views or len(set(self.input_views)) != len(self.input_views):
+            raise ConfigError(f"{key}.input_views: expected distinct view indices, got {list(self.input_views)}")
+        for name in ("pe_scale", "val_frame_stride", "lr_patience"):
+            _positive(getattr(self, name), f"{key}.{name}")
+        if self.pe_frequencies < 0:
+            raise ConfigError(f"{key}.pe_frequencies: expected an integer >= 0, got {self.pe_frequencies}")
+        if not 0 < self.lr_factor < 1:
+            raise ConfigError(f"{key}.lr_factor: expected a number in (0, 1), got {self.lr_factor}")
+        if self.label_loss_weight < 0:
+            raise ConfigError(f"{key}.label_loss_weight: expected a number >= 0, got {self.label_loss_weight}")
+        if not 0 <= self.foreground_fraction <= 1:
+            raise ConfigError(f"{key}.foreground_fraction: expected a number in [0, 1], got {self.foreground_fraction}")
+        for scene in SCENES:
+            if scene not in self.bounds:
+                raise ConfigError(f"{key}.bounds.{scene}: missing")
+            b = self.bounds[scene]
+            if not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):
+                want = "xmin < xmax, ymin < ymax, zmin < zmax"
+                raise ConfigError(f"{key}.bounds.{scene}: expected {want}, got {list(b)}")
+        for name in typing.get_args(ScaleName):
+            if name not in self.sizes:
+                raise ConfigError(f"{key}.sizes.{name}: missing")
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole params file; stages read ``scale_params`` and their own section."""
 
@@ -452,6 +544,7 @@ class Params:
     scenes: ScenesParams
     simulate: SimulateParams
     render: RenderParams
+    perception: PerceptionParams
     source: str = field(default="params.yaml", compare=False)
 
     @property
@@ -464,6 +557,12 @@ class Params:
         if self.seed < 0:
             raise ConfigError(f"seed: expected an integer >= 0, got {self.seed}")
         _validate_scenes(self)
+        views = self.render.views
+        for i, v in enumerate(self.perception.input_views):
+            if not 0 <= v < views:
+                raise ConfigError(f"perception.input_views[{i}]: {v} is not a view (render.views is {views})")
+        if len(self.perception.input_views) == views:
+            raise ConfigError("perception.input_views: every view is an input; no view is left for the loss")
         cubes = max(st.cubes for st in self.scenes.FluidCubeShake.settings.values())
         if cubes > len(self.render.appearance.cube_rgb):
             raise ConfigError(

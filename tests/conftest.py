@@ -66,5 +66,9 @@ def tiny_repo(tmp_path_factory) -> Path:
     assert "\nscale: default\n" in text
     (d / "params.yaml").write_text(text.replace("\nscale: default\n", "\nscale: tiny\n"))
     subprocess.run(["git", "init", "-q"], cwd=d, check=True)
+    # a clone has commits; dvclive reads the current revision
+    subprocess.run(["git", "add", "-A"], cwd=d, check=True)
+    git_user = ["-c", "user.name=intphys-tests", "-c", "user.email=tests@intphys.invalid"]
+    subprocess.run(["git", *git_user, "commit", "-qm", "tiny pipeline"], cwd=d, check=True)
     dvc(d, "repro")
     return d

@@ -13,7 +13,7 @@ from intphys.io.stores import open_store
 
 from .conftest import REPO, dvc
 
-STAGES = ["simulate", "render"]  # the stages that exist so far, in pipeline order
+STAGES = ["simulate", "render", "train_perception"]  # the stages that exist so far, in pipeline order
 
 
 def intphys_imports(path: Path, seen: set[Path] | None = None) -> set[Path]:
@@ -59,6 +59,11 @@ def test_tiny_pipeline_reproduces_every_stage(tiny_repo):
         assert json.loads((tiny_repo / "metrics" / "render" / f"{scene}.json").read_text())["images"] > 0
         for name in ("mosaic.gif", "masks.png"):
             assert (tiny_repo / "plots" / "render" / scene / name).stat().st_size > 0
+        perc = json.loads((tiny_repo / "metrics" / "perception" / f"{scene}.json").read_text())
+        assert perc["train"]["steps"] > 0 and all(perc[s]["mse"] >= 0 for s in ("ind", "ood"))
+        assert (tiny_repo / "models" / "perception" / f"{scene}.pt").stat().st_size > 0
+        assert (tiny_repo / "plots" / "perception" / scene / "reconstruction.png").stat().st_size > 0
+        assert (tiny_repo / "dvclive" / "perception" / scene / "plots" / "metrics" / "train" / "loss.tsv").exists()
     lock = YAML(typ="safe").load((tiny_repo / "dvc.lock").read_text())
     assert {f"{stage}@{s}" for stage in STAGES for s in SCENES} <= set(lock["stages"])
 

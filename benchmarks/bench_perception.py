@@ -1,0 +1,136 @@
+"""Perception training speed: training rays per second, and the achieved GFLOP/s of the
+radiance field's MLP against this machine's float32 matrix-multiply rate.
+
+- matmul: the best of repeated (4096 x 512) @ (512 x 512) float32 products;
+- MLP: forward + backward of the fully connected ResNet alone (lin_in, the per-view
+  blocks with their feature inputs, the view pooling, the pooled blocks, the head) on
+  the points of one training step, FLOPs counted as 2 per multiply-add, backward twice
+  the forward;
+- a whole training step (encoder, projection and sampling, MLP, compositing, losses,
+  backward, Adam) on a synthetic batch, as rays per second.
+
+    python benchmarks/bench_perception.py [--scale default] [--threads 2] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from intphys.config import load_params  # noqa: E402
+from intphys.perception.data import Batch  # noqa: E402
+from intphys.perception.model import N_LABELS, build_model, positional_encoding  # noqa: E402
+from intphys.perception.train import batch_loss  # noqa: E402
+from intphys.render.cameras import camera_rig  # noqa: E402
+
+
+def matmul_gflops(repeat: int) -> float:
+    a, b = torch.randn(4096, 512), torch.randn(512, 512)
+    best = 0.0
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            a @ b
+        best = max(best, 10 * 2 * 4096 * 512 * 512 / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def mlp_flops(model, points: int, views: int) -> float:
+    """Forward FLOPs of the MLP for ``points`` points seen from ``views`` views."""
+    w, cb, nb = model.width, model.combine_block, len(model.blocks)
+    d_in = model.lin_in.in_features
+    per_block = 2 * 2 * w * w
+    return points * (2 * d_in * w + views * cb * (per_block + w) + (nb - cb) * per_block + 2 * w * (4 + N_LABELS))
+
+
+def time_mlp(model, points: int, views: int, repeat: int) -> float:
+    """Best seconds of forward + backward of the MLP part alone."""
+    x = torch.randn(1, points, 3)
+    z = torch.randn(1, views, points, model.combine_block * model.width)
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        h = model.lin_in(positional_encoding(x, model.pe_frequencies, model.pe_scale))[:, None]
+        for i, block in enumerate(model.blocks):
+            if i == model.combine_block:
+                h = h.mean(1)
+            if i < model.combine_block:
+                h = h + z[..., i * model.width : (i + 1) * model.width]
+            h = block(h)
+        if model.combine_block == len(model.blocks):
+            h = h.mean(1)
+        model.head(torch.relu(h)).sum().backward()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scale", default="default")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    p = dataclasses.replace(p, scale=args.scale)
+    size, per = p.perception.sizes[args.scale], p.perception
+    image = p.render.image_size[args.scale]
+    torch.manual_seed(0)
+    model = build_model(size, per)
+    views = len(per.input_views)
+    points = size.batch_frames * size.rays_per_frame * size.samples_per_ray
+    peak = matmul_gflops(args.repeat)
+    flops = 3 * mlp_flops(model, points, views)
+    mlp_s = time_mlp(model, points, views, args.repeat)
+
+    w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], p.render.views, image))
+    rng = np.random.default_rng(0)
+    targets = [v for v in range(p.render.views) if v not in per.input_views]
+    b, r = size.batch_frames, size.rays_per_frame
+    batch = Batch(
+        images=torch.rand(b, views, 3, image, image),
+        pixels=torch.from_numpy(rng.integers(0, image, (b, r, 2))),
+        views=torch.from_numpy(rng.choice(targets, (b, r))),
+        rgb=torch.rand(b, r, 3),
+        labels=torch.from_numpy(rng.choice([0, 1, 3, 10], (b, r))),
+    )
+    bounds = torch.tensor(per.bounds["FluidCubeShake"])
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    gen = torch.Generator().manual_seed(0)
+    steps = []
+    for _ in range(args.repeat + 1):
+        t0 = time.perf_counter()
+        loss = batch_loss(model, batch, w2c, K, list(per.input_views), bounds, size.samples_per_ray,
+                          per.label_loss_weight, gen)["total"]  # fmt: skip
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        steps.append(time.perf_counter() - t0)
+    step_s = statistics.median(steps[1:])
+    report = {
+        "scale": args.scale,
+        "threads": args.threads,
+        "model": {"width": size.width, "blocks": size.blocks, "combine_block": size.combine_block,
+                  "input_views": views, "image": image},  # fmt: skip
+        "points_per_step": points,
+        "matmul_gflops": round(peak, 1),
+        "mlp_gflops": round(flops / mlp_s / 1e9, 1),
+        "mlp_fraction_of_matmul": round(flops / mlp_s / 1e9 / peak, 3),
+        "train_step_s": round(step_s, 3),
+        "train_rays_per_s": round(b * r / step_s, 1),
+    }
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

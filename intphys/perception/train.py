@@ -1,0 +1,249 @@
+"""Training the perception module: the loop, its checkpoint, resume and the NaN guard.
+
+The loop reads top to bottom: sample frames and rays, render, loss, step; validate every
+``val_every`` steps (the learning rate drops by ``lr_factor`` after ``lr_patience``
+checks without improvement); checkpoint every ``checkpoint_every`` steps. The
+checkpoint is one file holding the config, step, model, optimiser, scheduler and every
+RNG state, written atomically, so a resumed run continues exactly where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import random
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from intphys.config import Params
+from intphys.perception.data import Batch, FrameRef, FrameSource, make_batch
+from intphys.perception.model import PixelNeRF, build_model, label_to_class
+from intphys.perception.rays import pixel_rays, render_rays
+
+log = logging.getLogger("intphys.perception")
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (a non-finite loss or gradient, a mismatched checkpoint)."""
+
+
+def training_config(p: Params, scene: str, width: int, height: int) -> dict[str, Any]:
+    """Everything that decides the trained weights; a checkpoint resumes only under the
+    same values. (Device and thread count are left out: they change speed, not the run.)"""
+    per = dataclasses.asdict(p.perception)
+    for k in ("device", "threads", "sizes"):
+        per.pop(k)
+    per["bounds"] = list(p.perception.bounds[scene])
+    size = dataclasses.asdict(p.perception.sizes[p.scale])
+    for k in RESUMABLE:
+        size.pop(k)
+    return {
+        "scene": scene,
+        "seed": p.seed,
+        "scale": p.scale,
+        "image_size": [width, height],
+        "perception": _plain(per),
+        "size": _plain(size),
+    }
+
+
+RESUMABLE = ("steps", "checkpoint_every", "eval_frames_per_trajectory")
+"""Size params a checkpoint may resume under other values of: more steps continue a run."""
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
+def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two configs."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        key = f"{prefix}{k}"
+        if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+            out += config_diff(a[k], b[k], key + ".")
+        elif a.get(k) != b.get(k):
+            out.append(key)
+    return out
+
+
+# --- loss ----------------------------------------------------------------------------
+def batch_loss(
+    model: PixelNeRF, batch: Batch, w2c: torch.Tensor, K: torch.Tensor, input_views: list[int],
+    bounds: torch.Tensor, samples: int, label_weight: float, generator: torch.Generator | None,
+) -> dict[str, torch.Tensor]:  # fmt: skip
+    """Photometric L2 and rendered-label cross-entropy on a batch's target rays."""
+    feats = model.encode(batch.images)
+    o, d = pixel_rays(batch.pixels, w2c[batch.views], K[batch.views])
+    size = (batch.images.shape[-1], batch.images.shape[-2])
+    out = render_rays(model, feats, w2c[input_views], K[input_views], size, o, d, bounds, samples, generator)
+    rgb = torch.mean((out["rgb"] - batch.rgb) ** 2)
+    target = label_to_class(batch.labels)
+    label = -torch.log(out["labels"].gather(-1, target[..., None]).clamp_min(1e-6)).mean()
+    return {"rgb": rgb, "label": label, "total": rgb + label_weight * label}
+
+
+def psnr(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
+# --- checkpoint -------------------------------------------------------------------
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write atomically: a temp sibling, then rename; an interrupted save leaves the old file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def rng_state(rng: np.random.Generator, gen: torch.Generator) -> dict:
+    return {
+        "numpy": rng.bit_generator.state,
+        "torch_sampler": gen.get_state(),
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -> None:
+    rng.bit_generator.state = state["numpy"]
+    gen.set_state(state["torch_sampler"])
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+
+
+@dataclasses.dataclass
+class Trainer:
+    """Everything one training run needs, built by the stage."""
+
+    params: Params
+    scene: str
+    source: FrameSource
+    train_frames: list[FrameRef]
+    val_frames: list[FrameRef]
+    world_to_camera: torch.Tensor  # (V, 4, 4)
+    intrinsics: torch.Tensor  # (V, 3, 3)
+    checkpoint: Path
+    on_log: Callable[[int, dict[str, float]], None] | None = None
+
+    def __post_init__(self) -> None:
+        p = self.params
+        self.size = p.perception.sizes[p.scale]
+        self.config = training_config(p, self.scene, self.source.width, self.source.height)
+        self.input_views = list(p.perception.input_views)
+        self.bounds = torch.tensor(p.perception.bounds[self.scene], dtype=torch.float32)
+        torch.manual_seed(p.seed)
+        random.seed(p.seed)
+        self.model = build_model(self.size, p.perception)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate)
+        # torch counts "bad" checks beyond the patience; the paper reduces on the 3rd
+        self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            self.optimizer, mode="min", factor=p.perception.lr_factor, patience=p.perception.lr_patience - 1
+        )
+        self.rng = np.random.default_rng(np.random.SeedSequence([p.seed, 4242]))
+        self.gen = torch.Generator().manual_seed(p.seed)
+        self.step = 0
+        self.best_val = math.inf
+        # a fixed validation batch: the same rays at every check
+        vrng = np.random.default_rng(np.random.SeedSequence([p.seed, 777]))
+        n_val = min(8, len(self.val_frames))
+        refs = [self.val_frames[i] for i in sorted(vrng.choice(len(self.val_frames), n_val, replace=False))]
+        self.val_batch = make_batch(self.source, refs, p.perception.input_views, self.size.rays_per_frame,
+                                    p.perception.foreground_fraction, vrng)  # fmt: skip
+
+    # --- state ------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "config": self.config,
+            "step": self.step,
+            "best_val": self.best_val,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "rng": rng_state(self.rng, self.gen),
+        }
+
+    def resume(self) -> bool:
+        """Load the checkpoint if there is one; refuse one made under another config."""
+        if not self.checkpoint.exists():
+            return False
+        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        diff = config_diff(state["config"], self.config)
+        if diff:
+            raise TrainingError(
+                f"{self.checkpoint}: made with other values of {', '.join(diff)}; "
+                "delete it to train from scratch with the new params"
+            )
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"], self.rng, self.gen)
+        self.step, self.best_val = state["step"], state["best_val"]
+        log.info("%s: resumed from %s at step %d", self.scene, self.checkpoint, self.step)
+        return True
+
+    # --- the loop ---------------------------------------------------------------
+    def loss(self, batch: Batch, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        pp = self.params.perception
+        return batch_loss(self.model, batch, self.world_to_camera, self.intrinsics, self.input_views, self.bounds,
+                          self.size.samples_per_ray, pp.label_loss_weight, generator)  # fmt: skip
+
+    def validate(self) -> float:
+        self.model.eval()
+        with torch.no_grad():
+            loss = self.loss(self.val_batch, None)
+        self.model.train()
+        return float(loss["rgb"])
+
+    def train_step(self) -> dict[str, float]:
+        pp = self.params.perception
+        idx = self.rng.choice(len(self.train_frames), self.size.batch_frames, replace=False)
+        batch = make_batch(self.source, [self.train_frames[i] for i in idx], pp.input_views,
+                           self.size.rays_per_frame, pp.foreground_fraction, self.rng)  # fmt: skip
+        losses = self.loss(batch, self.gen)
+        for name, value in losses.items():
+            if not torch.isfinite(value):
+                raise TrainingError(f"step {self.step + 1}: the {name} loss is {float(value)}; "
+                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        for name, prm in self.model.named_parameters():
+            if prm.grad is not None and not torch.isfinite(prm.grad).all():
+                total = float(losses["total"])
+                raise TrainingError(f"step {self.step + 1}: non-finite gradient of {name} (loss {total:.4g}); "
+                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
+        self.optimizer.step()
+        self.step += 1
+        return {k: v.item() for k, v in losses.items()}
+
+    def run(self, progress: Callable[[int], None] | None = None) -> None:
+        """Train to ``steps``, from the checkpoint if there is one."""
+        self.model.train()
+        while self.step < self.size.steps:
+            losses = self.train_step()
+            row = {"train/loss": losses["total"], "train/rgb_mse": losses["rgb"], "train/psnr": psnr(losses["rgb"]),
+                   "train/label_nll": losses["label"]}  # fmt: skip
+            if self.step % self.size.val_every == 0:  # on a fixed schedule, so a resumed run decides alike
+                val = self.validate()
+                self.scheduler.step(val)
+                self.best_val = min(self.best_val, val)
+                row.update({"val/rgb_mse": val, "val/psnr": psnr(val), "lr": self.optimizer.param_groups[0]["lr"]})
+            if self.on_log is not None:
+                self.on_log(self.step, row)
+            if self.step % self.size.checkpoint_every == 0 or self.step == self.size.steps:
+                save_checkpoint(self.checkpoint, self.state())
+            if progress is not None:
+                progress(self.step)

@@ -1,0 +1,251 @@
+"""The perception module: projection and feature sampling, rays, volume rendering, the
+label head's classes, and training (overfit, resume, NaN guard, refusals)."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from intphys.config import load_params
+from intphys.io.stores import atomic_store
+from intphys.perception.data import FrameSource, make_batch, split_trajectories, train_val_frames
+from intphys.perception.model import (
+    N_LABELS,
+    build_model,
+    class_to_label,
+    label_to_class,
+    positional_encoding,
+    project_points,
+    sample_features,
+)
+from intphys.perception.rays import (
+    box_interval,
+    composite,
+    composite_naive,
+    pixel_rays,
+    stratified_samples,
+)
+from intphys.perception.train import Trainer, TrainingError
+from intphys.render.cameras import camera_rig, project
+from intphys.render.store import write_cameras, write_render_trajectory
+
+from .conftest import REPO
+
+
+# --- geometry -----------------------------------------------------------------------
+def test_projection_matches_the_contract_and_rays_invert_it():
+    p = load_params(REPO / "params.yaml")
+    w2c, K = camera_rig(p.render.cameras["FluidPour"], 6, 64)
+    pts = np.random.default_rng(0).uniform([-1, -1, 0], [1, 1, 2], (50, 3))
+    uv, z = project_points(torch.tensor(pts, dtype=torch.float32)[None], torch.from_numpy(w2c), torch.from_numpy(K))
+    for v in range(6):
+        ref_uv, ref_z = project(pts, w2c[v].astype(np.float64), K[v].astype(np.float64))
+        np.testing.assert_allclose(uv[0, v].numpy(), ref_uv, atol=1e-3)
+        np.testing.assert_allclose(z[0, v].numpy(), ref_z, atol=1e-4)
+    # a ray through pixel (c, r) projects back onto that pixel's centre at every depth
+    px = torch.tensor([[0, 0], [10, 40], [63, 63]])
+    o, d = pixel_rays(px, torch.from_numpy(w2c[2]), torch.from_numpy(K[2]))
+    for t in (1.0, 4.0):
+        back, _ = project((o + t * d).numpy().astype(np.float64), w2c[2].astype(np.float64), K[2].astype(np.float64))
+        np.testing.assert_allclose(back, px.numpy() + 0.5, atol=1e-3)
+    np.testing.assert_allclose(d.norm(dim=-1).numpy(), 1.0, atol=1e-6)
+
+
+def test_bilinear_feature_sampling_on_a_hand_made_map():
+    # a 2 x 2 feature map over a 4 x 4 image: feature cell (i, j) covers pixels 2i..2i+1
+    f = torch.tensor([[1.0, 2.0], [3.0, 4.0]]).reshape(1, 1, 1, 2, 2)
+    uv = torch.tensor([[[[1.0, 1.0], [3.0, 1.0], [2.0, 2.0], [1.0, 3.0], [0.0, 0.0], [9.0, 9.0]]]])
+    out = sample_features(f, uv, 4, 4)[0, 0, :, 0]
+    # cell centres at pixels 1 and 3; halfway is the mean; outside clamps to the border
+    np.testing.assert_allclose(out.numpy(), [1.0, 2.0, 2.5, 3.0, 1.0, 4.0], atol=1e-6)
+
+
+def test_box_interval_and_stratified_samples():
+    o = torch.tensor([[-5.0, 0.0, 0.5], [-5.0, 5.0, 0.5]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    near, far = box_interval(o, d, torch.tensor([-1.0, 1.0, -1.0, 1.0, 0.0, 1.0]))
+    np.testing.assert_allclose(near.numpy(), [4.0, far[1].item()])
+    np.testing.assert_allclose(far[0].item(), 6.0)
+    assert far[1] == near[1]  # the second ray misses the box
+    t = stratified_samples(near[:1], far[:1], 4, None)
+    np.testing.assert_allclose(t.numpy(), [[4.25, 4.75, 5.25, 5.75]])
+    g = torch.Generator().manual_seed(0)
+    t = stratified_samples(near[:1], far[:1], 4, g)
+    assert ((t >= 4.0) & (t <= 6.0)).all() and (torch.diff(t) > 0).all()
+
+
+def test_volume_rendering_of_a_known_density_gives_the_analytic_transmittance():
+    # constant density sigma over [0, L]: T(L) = exp(-sigma L), colour = (1 - T) c + ...
+    sigma, length, s = 0.7, 2.0, 64
+    t = (torch.arange(s) + 0.5)[None] * length / s
+    t = t - 0.5 * length / s  # samples at the starts of s equal intervals
+    sig = torch.full((1, s), sigma)
+    vals = torch.ones(1, s, 1)
+    col, w, trans = composite(sig, vals, t, torch.tensor([length]))
+    assert trans.item() == pytest.approx(np.exp(-sigma * length), rel=1e-4)
+    assert col.item() == pytest.approx(1 - np.exp(-sigma * length), rel=1e-4)
+    # a slab of density between 1 and 1.5 only
+    sig = torch.where((t >= 1.0) & (t < 1.5), 3.0, 0.0)
+    _, w, trans = composite(sig, vals, t, torch.tensor([length]))
+    assert trans.item() == pytest.approx(np.exp(-3.0 * 0.5), rel=1e-4)
+    assert w[t < 1.0].abs().max() == 0
+
+
+def test_composite_matches_its_naive_reference():
+    g = torch.Generator().manual_seed(1)
+    sig = torch.rand(3, 5, 17, generator=g) * 4
+    vals = torch.rand(3, 5, 17, 4, generator=g)
+    t = torch.sort(torch.rand(3, 5, 17, generator=g) * 3, -1).values
+    far = torch.full((3, 5), 3.5)
+    a, b = composite(sig, vals, t, far), composite_naive(sig, vals, t, far)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x.numpy(), y.numpy(), atol=1e-5)
+
+
+def test_label_classes_round_trip_and_positional_encoding_shape():
+    labels = torch.tensor([0, 1, 2, 3, 10, 11, 12, 13])
+    classes = label_to_class(labels)
+    assert classes.tolist() == list(range(N_LABELS))
+    assert class_to_label(classes).tolist() == labels.tolist()
+    x = torch.zeros(4, 3)
+    assert positional_encoding(x, 6, 1.0).shape == (4, 39)
+
+
+def test_building_the_model_opens_no_network_connection(monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("network access")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    p = load_params(REPO / "params.yaml")
+    model = build_model(p.perception.sizes["tiny"], p.perception)
+    assert sum(x.numel() for x in model.parameters()) > 1e6
+    bad = dataclasses.replace(p.perception, encoder_weights="/no/such/weights.pt")
+    with pytest.raises(FileNotFoundError, match="perception.encoder_weights"):
+        build_model(p.perception.sizes["tiny"], bad)
+
+
+# --- training ---------------------------------------------------------------------
+SIZE = 16
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory) -> tuple[Path, object]:
+    """A render store of 16 x 16 images: a coloured square that moves over 6 frames."""
+    p = load_params(REPO / "params.yaml")
+    w2c, K = camera_rig(p.render.cameras["FluidCubeShake"], 6, SIZE)
+    path = tmp_path_factory.mktemp("perc") / "FluidCubeShake.zarr"
+    rng = np.random.default_rng(0)
+    with atomic_store(path, "FluidCubeShake", {"width": SIZE, "height": SIZE, "views": 6, "scale": "tiny"}) as root:
+        write_cameras(root, w2c, K)
+        for tid in ("000000", "000001"):
+            rgb = np.full((6, 6, SIZE, SIZE, 3), 40, np.uint8)
+            mask = np.zeros((6, 6, SIZE, SIZE), np.uint8)
+            for f in range(6):
+                for v in range(6):
+                    r, c = 3 + (f + v) % 6, 4 + v
+                    rgb[f, v, r : r + 5, c : c + 5] = rng.integers(0, 256, 3)
+                    mask[f, v, r : r + 5, c : c + 5] = 1
+            write_render_trajectory(root, tid, {"setting": "Env1", "split": "train"}, {"rgb": rgb, "mask": mask,
+                                                                                      "segmentation": mask})
+    size = dataclasses.replace(p.perception.sizes["tiny"], steps=6, val_every=2, checkpoint_every=3,
+                               rays_per_frame=64, samples_per_ray=8)  # fmt: skip
+    per = dataclasses.replace(p.perception, input_views=(0, 1), sizes={**p.perception.sizes, "tiny": size},
+                              val_frame_stride=3)  # fmt: skip
+    return path, dataclasses.replace(p, scale="tiny", perception=per)
+
+
+def make_trainer(path: Path, p, ckpt: Path, **size_fields) -> Trainer:
+    if size_fields:
+        size = dataclasses.replace(p.perception.sizes["tiny"], **size_fields)
+        per = dataclasses.replace(p.perception, sizes={**p.perception.sizes, "tiny": size})
+        p = dataclasses.replace(p, perception=per)
+    root = zarr.open_group(str(path), mode="r")
+    trajs = split_trajectories(root)["train"]
+    src = FrameSource(root, trajs)
+    tr, va = train_val_frames(trajs, src.frames, p.perception.val_frame_stride)
+    w2c, K = (torch.from_numpy(root[k][...]) for k in ("cameras/world_to_camera", "cameras/intrinsics"))
+    return Trainer(p, "FluidCubeShake", src, tr, va, w2c, K, ckpt)
+
+
+def test_batches_draw_foreground_rays_from_target_views(synthetic):
+    path, p = synthetic
+    root = zarr.open_group(str(path), mode="r")
+    src = FrameSource(root, ["000000"])
+    from intphys.perception.data import FrameRef
+
+    b = make_batch(src, [FrameRef("000000", 2)], (0, 1), 100, 0.5, np.random.default_rng(0))
+    assert b.images.shape == (1, 2, 3, SIZE, SIZE) and b.pixels.shape == (1, 100, 2)
+    assert set(b.views.unique().tolist()) <= {2, 3, 4, 5}
+    assert (b.labels > 0).sum() >= 50
+    rgb = root["trajectories/000000/rgb"][2]
+    for k in range(0, 100, 7):
+        v, (c, r) = int(b.views[0, k]), b.pixels[0, k].tolist()
+        np.testing.assert_allclose(b.rgb[0, k].numpy(), rgb[v, r, c] / 255.0, atol=1e-6)
+
+
+def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path):
+    path, p = synthetic
+    torch.set_num_threads(2)
+    tr = make_trainer(path, p, tmp_path / "ck.pt", rays_per_frame=128)
+    tr.train_frames = tr.train_frames[:1]  # one frame: two input views of 16 x 16, the other four the targets
+    tr.size = dataclasses.replace(tr.size, batch_frames=1)
+    for g in tr.optimizer.param_groups:
+        g["lr"] = 2e-3
+    fixed = make_batch(tr.source, tr.train_frames, (0, 1), 256, 0.5, np.random.default_rng(5))
+    with torch.no_grad():
+        before = tr.loss(fixed, None)["total"].item()
+    for _ in range(80):
+        tr.train_step()
+    with torch.no_grad():
+        after = tr.loss(fixed, None)["total"].item()
+    assert after < 0.5 * before, (before, after)
+
+
+def test_resumed_training_reaches_the_same_weights(synthetic, tmp_path):
+    path, p = synthetic
+    torch.set_num_threads(1)
+    straight = make_trainer(path, p, tmp_path / "a.pt")
+    straight.run()
+    first = make_trainer(path, p, tmp_path / "b.pt", steps=3)  # stopped at a checkpoint ...
+    first.run()
+    second = make_trainer(path, p, tmp_path / "b.pt")  # ... and resumed to the end
+    assert second.resume() and second.step == 3
+    second.run()
+    assert second.step == straight.step == 6
+    for (name, a), b in zip(straight.model.state_dict().items(), second.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_changed_config_refuses_to_resume_naming_the_keys(synthetic, tmp_path):
+    path, p = synthetic
+    make_trainer(path, p, tmp_path / "c.pt", steps=3).run()
+    size = dataclasses.replace(p.perception.sizes["tiny"], learning_rate=3e-4)
+    per = dataclasses.replace(p.perception, label_loss_weight=0.5, sizes={**p.perception.sizes, "tiny": size})
+    q = dataclasses.replace(p, perception=per)
+    with pytest.raises(TrainingError, match=r"perception.label_loss_weight, size.learning_rate"):
+        make_trainer(path, q, tmp_path / "c.pt").resume()
+    assert make_trainer(path, p, tmp_path / "c.pt", steps=9).resume()  # more steps: a resume
+
+
+def test_non_finite_loss_stops_with_the_step_and_term_and_keeps_the_last_checkpoint(synthetic, tmp_path, monkeypatch):
+    path, p = synthetic
+    tr = make_trainer(path, p, tmp_path / "n.pt")
+    calls = {"n": 0}
+    query = tr.model.query
+
+    def poisoned(*a, **k):
+        calls["n"] += 1
+        rgb, sigma, logits = query(*a, **k)
+        return (rgb * float("nan"), sigma, logits) if tr.step >= 4 else (rgb, sigma, logits)
+
+    monkeypatch.setattr(tr.model, "query", poisoned)
+    with pytest.raises(TrainingError, match=r"step 5: the rgb loss is nan"):
+        tr.run()
+    assert torch.load(tmp_path / "n.pt", weights_only=False)["step"] == 3

@@ -216,7 +216,7 @@ class Trainer:
         losses = self.loss(batch, self.gen)
         for name, value in losses.items():
             if not torch.isfinite(value):
-                raise TrainingError(f"step {self.step + 1}: the {name} loss is {float(value)}; "
+                raise TrainingError(f"step {self.step + 1}: the {name} loss is {value.item()}; "
                                     f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
         self.optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()

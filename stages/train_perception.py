@@ -55,9 +55,11 @@ def main(argv: list[str] | None = None) -> None:
                   p.render.views)  # fmt: skip
         raise SystemExit(2)
     pp = p.perception
+    if pp.device == "cuda" and not torch.cuda.is_available():
+        log.error("perception.device: cuda, but torch sees no CUDA device")
+        raise SystemExit(2)
     device = "cuda" if pp.device == "cuda" or (pp.device == "auto" and torch.cuda.is_available()) else "cpu"
-    if device != "cpu":
-        log.warning("perception.device %s: this stage trains on the CPU only so far; using the CPU", pp.device)
+    log.info("%s: training on %s", args.scene, device)
     torch.set_num_threads(pp.threads)
     interrupt_on_sigterm()
 
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     train_frames, val_frames = train_val_frames(splits["train"], train_src.frames, pp.val_frame_stride)
     ckpt = Path(args.checkpoint)
     live = Path(args.live)
-    trainer = Trainer(p, args.scene, train_src, train_frames, val_frames, w2c, K, ckpt)
+    trainer = Trainer(p, args.scene, train_src, train_frames, val_frames, w2c, K, ckpt, device=device)
     try:
         resumed = trainer.resume()
     except TrainingError as e:

@@ -7,6 +7,7 @@ th frame of the training trajectories is held out for validation.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +66,9 @@ class Batch:
     views: torch.Tensor  # (B, R) long: the target view of each ray
     rgb: torch.Tensor  # (B, R, 3) float in [0, 1]
     labels: torch.Tensor  # (B, R) long contract labels
+
+    def to(self, device: torch.device | str) -> Batch:
+        return Batch(*(getattr(self, f.name).to(device) for f in dataclasses.fields(self)))
 
 
 def make_batch(

@@ -23,10 +23,12 @@ def render_views(
     """Render ``views`` of one frame from its input images (Vin, H, W, 3) uint8:
     rgb (len(views), H, W, 3) uint8 and labels (len(views), H, W) uint8 (contract labels)."""
     model.eval()
+    dev = next(model.parameters()).device
+    w2c, K, bounds = w2c.to(dev), K.to(dev), bounds.to(dev)
     h, w = images.shape[1:3]
-    x = torch.from_numpy(images).permute(0, 3, 1, 2).float()[None] / 255.0
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float()[None].to(dev) / 255.0
     feats = model.encode(x)
-    rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    rows, cols = torch.meshgrid(torch.arange(h, device=dev), torch.arange(w, device=dev), indexing="ij")
     pixels = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
     rgb_out, lab_out = [], []
     for v in views:
@@ -40,8 +42,8 @@ def render_views(
             lab_parts.append(class_to_label(out["labels"][0].argmax(-1)))
         rgb_out.append(torch.cat(rgb_parts).reshape(h, w, 3))
         lab_out.append(torch.cat(lab_parts).reshape(h, w))
-    rgb = (torch.stack(rgb_out).clamp(0, 1) * 255.0).round().to(torch.uint8).numpy()
-    return rgb, torch.stack(lab_out).to(torch.uint8).numpy()
+    rgb = (torch.stack(rgb_out).clamp(0, 1) * 255.0).round().to(torch.uint8).cpu().numpy()
+    return rgb, torch.stack(lab_out).to(torch.uint8).cpu().numpy()
 
 
 def mse_255(a: np.ndarray, b: np.ndarray) -> float:

@@ -110,12 +110,15 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 
 def rng_state(rng: np.random.Generator, gen: torch.Generator) -> dict:
-    return {
+    state = {
         "numpy": rng.bit_generator.state,
         "torch_sampler": gen.get_state(),
         "torch": torch.get_rng_state(),
         "python": random.getstate(),
     }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -> None:
@@ -123,6 +126,8 @@ def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -
     gen.set_state(state["torch_sampler"])
     torch.set_rng_state(state["torch"])
     random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 @dataclasses.dataclass
@@ -138,23 +143,26 @@ class Trainer:
     intrinsics: torch.Tensor  # (V, 3, 3)
     checkpoint: Path
     on_log: Callable[[int, dict[str, float]], None] | None = None
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         p = self.params
         self.size = p.perception.sizes[p.scale]
         self.config = training_config(p, self.scene, self.source.width, self.source.height)
         self.input_views = list(p.perception.input_views)
-        self.bounds = torch.tensor(p.perception.bounds[self.scene], dtype=torch.float32)
+        dev = torch.device(self.device)
+        self.bounds = torch.tensor(p.perception.bounds[self.scene], dtype=torch.float32, device=dev)
+        self.world_to_camera, self.intrinsics = self.world_to_camera.to(dev), self.intrinsics.to(dev)
         torch.manual_seed(p.seed)
         random.seed(p.seed)
-        self.model = build_model(self.size, p.perception)
+        self.model = build_model(self.size, p.perception).to(dev)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate)
         # torch counts "bad" checks beyond the patience; the paper reduces on the 3rd
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=p.perception.lr_factor, patience=p.perception.lr_patience - 1
         )
         self.rng = np.random.default_rng(np.random.SeedSequence([p.seed, 4242]))
-        self.gen = torch.Generator().manual_seed(p.seed)
+        self.gen = torch.Generator(device=dev).manual_seed(p.seed)
         self.step = 0
         self.best_val = math.inf
         # a fixed validation batch: the same rays at every check
@@ -162,7 +170,7 @@ class Trainer:
         n_val = min(8, len(self.val_frames))
         refs = [self.val_frames[i] for i in sorted(vrng.choice(len(self.val_frames), n_val, replace=False))]
         self.val_batch = make_batch(self.source, refs, p.perception.input_views, self.size.rays_per_frame,
-                                    p.perception.foreground_fraction, vrng)  # fmt: skip
+                                    p.perception.foreground_fraction, vrng).to(dev)  # fmt: skip
 
     # --- state ------------------------------------------------------------------
     def state(self) -> dict:
@@ -213,7 +221,7 @@ class Trainer:
         idx = self.rng.choice(len(self.train_frames), self.size.batch_frames, replace=False)
         batch = make_batch(self.source, [self.train_frames[i] for i in idx], pp.input_views,
                            self.size.rays_per_frame, pp.foreground_fraction, self.rng)  # fmt: skip
-        losses = self.loss(batch, self.gen)
+        losses = self.loss(batch.to(self.device), self.gen)
         for name, value in losses.items():
             if not torch.isfinite(value):
                 raise TrainingError(f"step {self.step + 1}: the {name} loss is {value.item()}; "

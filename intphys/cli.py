@@ -6,10 +6,12 @@ import json
 import logging
 import os
 import signal
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from intphys.config import ConfigError, Params, load_params
+from intphys.io.stores import StoreError
 
 log = logging.getLogger("intphys")
 
@@ -45,3 +47,19 @@ def write_json(path: str | Path, data: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
+
+
+def open_input_or_exit(opener: Callable[..., Any], path: str | Path, scene: str, scale: str, made_by: str) -> Any:
+    """An upstream stage's store, opened with ``opener(path, scene)``; one that is
+    missing, incomplete, of another scene or made at another scale is logged and the
+    stage exits 2 before any work."""
+    try:
+        root = opener(path, scene)
+    except StoreError as e:
+        log.error("%s", e)
+        raise SystemExit(2) from None
+    if root.attrs.get("scale") != scale:
+        log.error("%s: made at scale %r, but params say scale %r; rerun %s", path, root.attrs.get("scale"), scale,
+                  made_by)  # fmt: skip
+        raise SystemExit(2)
+    return root

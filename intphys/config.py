@@ -421,14 +421,11 @@ class RenderParams:
         _positive(self.workers, f"{key}.workers")
         _positive(self.threads_per_worker, f"{key}.threads_per_worker")
         _positive(self.views, f"{key}.views")
+        _require(self.image_size, typing.get_args(ScaleName), f"{key}.image_size")
+        _require(self.cameras, SCENES, f"{key}.cameras")
         for name in typing.get_args(ScaleName):
-            if name not in self.image_size:
-                raise ConfigError(f"{key}.image_size.{name}: missing (expected an integer)")
             if self.image_size[name] < 8:
                 raise ConfigError(f"{key}.image_size.{name}: expected an integer >= 8, got {self.image_size[name]}")
-        for scene in SCENES:
-            if scene not in self.cameras:
-                raise ConfigError(f"{key}.cameras.{scene}: missing")
         if len(self.appearance.cube_rgb) != len(self.colour_prior.cubes):
             raise ConfigError(
                 f"{key}.colour_prior.cubes: {len(self.colour_prior.cubes)} ranges for "
@@ -520,16 +517,13 @@ class PerceptionParams:
             raise ConfigError(f"{key}.label_loss_weight: expected a number >= 0, got {self.label_loss_weight}")
         if not 0 <= self.foreground_fraction <= 1:
             raise ConfigError(f"{key}.foreground_fraction: expected a number in [0, 1], got {self.foreground_fraction}")
+        _require(self.bounds, SCENES, f"{key}.bounds")
+        _require(self.sizes, typing.get_args(ScaleName), f"{key}.sizes")
         for scene in SCENES:
-            if scene not in self.bounds:
-                raise ConfigError(f"{key}.bounds.{scene}: missing")
             b = self.bounds[scene]
             if not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):
                 want = "xmin < xmax, ymin < ymax, zmin < zmax"
                 raise ConfigError(f"{key}.bounds.{scene}: expected {want}, got {list(b)}")
-        for name in typing.get_args(ScaleName):
-            if name not in self.sizes:
-                raise ConfigError(f"{key}.sizes.{name}: missing")
 
 
 @dataclass(frozen=True)
@@ -668,6 +662,13 @@ def _check_action_ranges(scene: str, actions: Any) -> None:
 
 
 # --- generic typed conversion ---------------------------------------------------------
+def _require(mapping: dict, names: typing.Iterable[str], key: str) -> None:
+    """Every one of ``names`` is a key of ``mapping`` (a table per scene or per scale)."""
+    for name in names:
+        if name not in mapping:
+            raise ConfigError(f"{key}.{name}: missing")
+
+
 def _positive(value: float, key: str) -> None:
     if not value > 0:
         raise ConfigError(f"{key}: expected a number > 0, got {value}")

@@ -14,10 +14,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from intphys.cli import interrupt_on_sigterm, load_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
 from intphys.config import SCENES, Params  # noqa: E402
 from intphys.io.sim import open_sim, read_trajectory, trajectory_ids  # noqa: E402
-from intphys.io.stores import StoreError, atomic_store  # noqa: E402
+from intphys.io.stores import atomic_store  # noqa: E402
 from intphys.render.run import (  # noqa: E402
     iou_summary,
     make_renderer,
@@ -58,15 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     setup_logging()
     p = load_or_exit(args.params)
-    try:
-        sim = open_sim(args.sim, args.scene)
-    except StoreError as e:
-        log.error("%s", e)
-        raise SystemExit(2) from None
-    if sim.attrs.get("scale") != p.scale:
-        log.error("%s: simulated at scale %r, but params say scale %r; rerun simulate", args.sim,
-                  sim.attrs.get("scale"), p.scale)  # fmt: skip
-        raise SystemExit(2)
+    sim = open_input_or_exit(open_sim, args.sim, args.scene, p.scale, "simulate")
     ids = trajectory_ids(sim)
     if p.render.preview.trajectory >= len(ids):
         log.error("render.preview.trajectory: %d, but %s holds %d trajectories", p.render.preview.trajectory,

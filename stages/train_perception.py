@@ -17,9 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from intphys.cli import interrupt_on_sigterm, load_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
 from intphys.config import SCENES  # noqa: E402
-from intphys.io.stores import StoreError  # noqa: E402
 from intphys.perception.data import FrameSource, split_trajectories, train_val_frames  # noqa: E402
 from intphys.perception.evaluate import eval_refs, evaluate_split, mean_images, write_grid  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
@@ -41,15 +40,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     setup_logging()
     p = load_or_exit(args.params)
-    try:
-        root = open_render(args.render, args.scene)
-    except StoreError as e:
-        log.error("%s", e)
-        raise SystemExit(2) from None
-    if root.attrs.get("scale") != p.scale:
-        log.error("%s: rendered at scale %r, but params say scale %r; rerun render", args.render,
-                  root.attrs.get("scale"), p.scale)  # fmt: skip
-        raise SystemExit(2)
+    root = open_input_or_exit(open_render, args.render, args.scene, p.scale, "render")
     if root.attrs["views"] != p.render.views:
         log.error("%s: %d views, but render.views is %d; rerun render", args.render, root.attrs["views"],
                   p.render.views)  # fmt: skip

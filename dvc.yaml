@@ -95,3 +95,54 @@ stages:
         - dvclive/perception/${item}/plots/metrics:
             x: step
             cache: false
+
+  extract_points:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/extract_points.py --scene ${item} --params params.yaml --render data/render/${item}.zarr
+        --sim data/sim/${item}.zarr --checkpoint models/perception/${item}.pt --out data/points/${item}.zarr
+        --metrics metrics/points/${item}.json --plots plots/points/${item}
+      deps:
+        - stages/extract_points.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/io
+        - intphys/perception
+        - intphys/points
+        - intphys/render
+        - data/render/${item}.zarr
+        - data/sim/${item}.zarr
+        - models/perception/${item}.pt
+      params:
+        - scale
+        - seed
+        - perception
+        - render.views
+        - points
+      outs:
+        - data/points/${item}.zarr
+        - plots/points/${item}/counts.csv:  # drawn by the top-level plots below
+            cache: false
+      metrics:
+        - metrics/points/${item}.json:
+            cache: false
+      plots:
+        - plots/points/${item}/points.png:
+            cache: false
+
+plots:
+  - extracted points per object, FluidPour:
+      x: frame
+      y:
+        plots/points/FluidPour/counts.csv: [fluid]
+  - extracted points per object, FluidCubeShake:
+      x: frame
+      y:
+        plots/points/FluidCubeShake/counts.csv: [fluid, cube0, cube1]
+  - extracted points per object, GranularPush:
+      x: frame
+      y:
+        plots/points/GranularPush/counts.csv: [granular]

@@ -174,6 +174,10 @@ perception:
     FluidPour: [-2.4, 2.4, -1.6, 1.6, -0.3, 3.6]
     FluidCubeShake: [-1.8, 1.8, -1.8, 1.8, -0.3, 1.4]
     GranularPush: [-2.5, 2.5, -2.5, 2.5, -0.3, 1.0]
+  mask_carving:                     # the masks' visual hull zeroes density above the table (measured per scene)
+    FluidPour: true
+    FluidCubeShake: false
+    GranularPush: false
   pe_frequencies: 6                 # pixelNeRF's positional encoding
   pe_scale: 1.0
   lr_factor: 0.2                    # reduce by 80% ...
@@ -182,9 +186,33 @@ perception:
   foreground_fraction: 0.5
   val_frame_stride: 10
   sizes:                            # Adam as the paper (1e-4 at paper scale); x0.2 after 3 stalled checks
-    tiny: {width: 32, blocks: 2, combine_block: 1, steps: 12, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, learning_rate: 5.0e-4,
-           val_every: 4, checkpoint_every: 4, eval_frames_per_trajectory: 1}
-    default: {width: 96, blocks: 4, combine_block: 2, steps: 1500, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, learning_rate: 5.0e-4,
+    tiny: {width: 32, blocks: 2, combine_block: 1, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 5.0e-4,
+           val_every: 25, checkpoint_every: 50, eval_frames_per_trajectory: 1}
+    default: {width: 96, blocks: 4, combine_block: 2, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, fine_samples_per_ray: 0, learning_rate: 5.0e-4,
               val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2}
-    paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, learning_rate: 1.0e-4,
+    paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, fine_samples_per_ray: 64, learning_rate: 1.0e-4,
             val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10}
+
+points:
+  workers: 2
+  threads_per_worker: 1
+  occupancy_threshold: {tiny: 0.3, default: 0.99, paper: 0.99}  # 1 - exp(-sigma delta) of a kept cell (paper: 0.99)
+  coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
+  coarse_occupancy: 0.5             # blocks denser than this (and their neighbours) are queried in full
+  min_points: 8                     # per object, after farthest point sampling
+  chunk: 16384                      # points per query of the field
+  regions:                          # xmin xmax ymin ymax zmin zmax of the grid: where water, cubes, grains go
+    FluidPour: [-2.1, 2.4, -0.9, 0.9, 0.0, 3.3]
+    FluidCubeShake: [-1.5, 1.5, -1.5, 1.5, 0.0, 1.2]
+    GranularPush: [-2.0, 2.0, -2.0, 2.0, 0.0, 0.8]
+  grid:                             # cells along x y z (paper: 40^3, 40^3, 70^3)
+    FluidPour: {tiny: [18, 8, 14], default: [90, 36, 66], paper: [40, 40, 40]}
+    FluidCubeShake: {tiny: [16, 16, 8], default: [50, 50, 20], paper: [40, 40, 40]}
+    GranularPush: {tiny: [20, 20, 6], default: [66, 66, 14], paper: [70, 70, 70]}
+  fps_ratio:                        # share of each object's occupied cells kept (paper: ~5%, 10%, 10%)
+    FluidPour: {tiny: 0.3, default: 0.1, paper: 0.05}
+    FluidCubeShake: {tiny: 0.3, default: 0.1, paper: 0.1}
+    GranularPush: {tiny: 0.3, default: 0.1, paper: 0.1}
+  preview:
+    trajectory: 0
+    frames: 4

@@ -86,7 +86,7 @@ def main() -> None:
     size, per = p.perception.sizes[args.scale], p.perception
     image = p.render.image_size[args.scale]
     torch.manual_seed(0)
-    model = build_model(size, per)
+    model = build_model(size, per, "FluidCubeShake")
     views = len(per.input_views)
     points = size.batch_frames * size.rays_per_frame * size.samples_per_ray
     peak = matmul_gflops(args.repeat)
@@ -99,6 +99,7 @@ def main() -> None:
     b, r = size.batch_frames, size.rays_per_frame
     batch = Batch(
         images=torch.rand(b, views, 3, image, image),
+        masks=torch.from_numpy(rng.choice([0, 1, 3, 10], (b, views, image, image))),
         pixels=torch.from_numpy(rng.integers(0, image, (b, r, 2))),
         views=torch.from_numpy(rng.choice(targets, (b, r))),
         rgb=torch.rand(b, r, 3),

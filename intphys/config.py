@@ -454,7 +454,10 @@ class PerceptionSizeParams:
     rays_per_frame: int
     """Rays per frame, drawn from its target views (paper: 1024 per batch)."""
     samples_per_ray: int
-    """Stratified samples per ray between the bounds (paper: 64)."""
+    """Stratified (coarse) samples per ray between the bounds (paper: 64)."""
+    fine_samples_per_ray: int
+    """Samples drawn from the coarse weights (NeRF's hierarchical sampling) and evaluated
+    with the coarse ones by the same field; 0: coarse only (pixelNeRF: 16 + 64 more)."""
     learning_rate: float
     """Adam's (paper: 1e-4; the CPU default's short run uses a larger one)."""
     val_every: int
@@ -470,6 +473,8 @@ class PerceptionSizeParams:
         if not 1 <= self.combine_block <= self.blocks:
             got = self.combine_block
             raise ConfigError(f"{key}.combine_block: expected an integer in [1, blocks={self.blocks}], got {got}")
+        if self.fine_samples_per_ray < 0:
+            raise ConfigError(f"{key}.fine_samples_per_ray: expected an integer >= 0, got {self.fine_samples_per_ray}")
 
 
 @dataclass(frozen=True)
@@ -487,6 +492,10 @@ class PerceptionParams:
     bounds: dict[SceneName, tuple[float, float, float, float, float, float]]
     """xmin, xmax, ymin, ymax, zmin, zmax of the rendered volume; rays are sampled
     between where they enter and leave it (the near and far planes)."""
+    mask_carving: dict[SceneName, bool]
+    """Visual hull of the input masks: above the table, a point that projects onto the
+    background of any input view has no density (the masks' foreground, dilated by one
+    pixel, multiplies the field's density)."""
     pe_frequencies: int
     """Positional-encoding octaves (pixelNeRF: 6)."""
     pe_scale: float
@@ -518,12 +527,81 @@ class PerceptionParams:
         if not 0 <= self.foreground_fraction <= 1:
             raise ConfigError(f"{key}.foreground_fraction: expected a number in [0, 1], got {self.foreground_fraction}")
         _require(self.bounds, SCENES, f"{key}.bounds")
+        _require(self.mask_carving, SCENES, f"{key}.mask_carving")
         _require(self.sizes, typing.get_args(ScaleName), f"{key}.sizes")
         for scene in SCENES:
             b = self.bounds[scene]
             if not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):
                 want = "xmin < xmax, ymin < ymax, zmin < zmax"
                 raise ConfigError(f"{key}.bounds.{scene}: expected {want}, got {list(b)}")
+
+
+@dataclass(frozen=True)
+class PointsPreviewParams:
+    trajectory: int
+    """Index (store order) of the trajectory whose point counts are plotted."""
+    frames: int
+    """Frames of the extracted-against-true PNG."""
+
+
+@dataclass(frozen=True)
+class PointsParams:
+    """Point extraction from the trained field (the paper's "Sampling 3D points")."""
+
+    workers: int
+    """Processes, one trajectory at a time each."""
+    threads_per_worker: int
+    """torch CPU threads per worker."""
+    occupancy_threshold: dict[ScaleName, float]
+    """A cell is kept when 1 - exp(-sigma * delta) exceeds this (paper: 0.99); per scale,
+    since the tiny scale's few training steps leave a nearly transparent field."""
+    coarse_factor: int
+    """Cells per block (along each axis) of the coarse pass; 1: query every hull cell."""
+    coarse_occupancy: float
+    """A block (and its neighbours) is queried in full when the occupancy at its centre,
+    at the fine cell size, exceeds this."""
+    min_points: int
+    """Each object keeps at least this many points (or all it has)."""
+    chunk: int
+    """Points per query of the field."""
+    regions: dict[SceneName, tuple[float, float, float, float, float, float]]
+    """xmin, xmax, ymin, ymax, zmin, zmax of the grid; where the scene's fluid, cubes and
+    grains can be."""
+    grid: dict[SceneName, dict[ScaleName, tuple[int, int, int]]]
+    """Cells along x, y, z (paper: 40^3 for the fluid scenes, 70^3 for GranularPush)."""
+    fps_ratio: dict[SceneName, dict[ScaleName, float]]
+    """Share of each object's occupied cells kept by farthest point sampling (paper: about
+    5% for FluidPour, 10% for the others)."""
+    preview: PointsPreviewParams
+
+    def _validate(self, key: str) -> None:
+        for name in ("workers", "threads_per_worker", "coarse_factor", "min_points", "chunk"):
+            _positive(getattr(self, name), f"{key}.{name}")
+        if not 0 < self.coarse_occupancy < 1:
+            raise ConfigError(f"{key}.coarse_occupancy: expected a number in (0, 1), got {self.coarse_occupancy}")
+        _require(self.occupancy_threshold, typing.get_args(ScaleName), f"{key}.occupancy_threshold")
+        for scale, t in self.occupancy_threshold.items():
+            if not 0 < t < 1:
+                raise ConfigError(f"{key}.occupancy_threshold.{scale}: expected a number in (0, 1), got {t}")
+        _positive(self.preview.frames, f"{key}.preview.frames")
+        if self.preview.trajectory < 0:
+            raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
+        scales = typing.get_args(ScaleName)
+        for name in ("regions", "grid", "fps_ratio"):
+            _require(getattr(self, name), SCENES, f"{key}.{name}")
+        for scene in SCENES:
+            b = self.regions[scene]
+            if not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):
+                want = "xmin < xmax, ymin < ymax, zmin < zmax"
+                raise ConfigError(f"{key}.regions.{scene}: expected {want}, got {list(b)}")
+            _require(self.grid[scene], scales, f"{key}.grid.{scene}")
+            _require(self.fps_ratio[scene], scales, f"{key}.fps_ratio.{scene}")
+            for scale in scales:
+                for n in self.grid[scene][scale]:
+                    _positive(n, f"{key}.grid.{scene}.{scale}")
+                r = self.fps_ratio[scene][scale]
+                if not 0 < r <= 1:
+                    raise ConfigError(f"{key}.fps_ratio.{scene}.{scale}: expected a number in (0, 1], got {r}")
 
 
 @dataclass(frozen=True)
@@ -539,6 +617,7 @@ class Params:
     simulate: SimulateParams
     render: RenderParams
     perception: PerceptionParams
+    points: PointsParams
     source: str = field(default="params.yaml", compare=False)
 
     @property

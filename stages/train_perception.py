@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
         src = FrameSource(root, splits[split])
         refs = eval_refs(src, size.eval_frames_per_trajectory)
         m, pairs = evaluate_split(trainer.model, src, refs, mean_img, w2c, K, list(pp.input_views), bounds,
-                                  size.samples_per_ray)  # fmt: skip
+                                  size.samples_per_ray, size.fine_samples_per_ray)  # fmt: skip
         metrics[name] = m
         grid += [(name, truth, pred) for truth, pred in pairs[:2]]
         log.info("%s %s: MSE %.1f (mean image %.1f), SSIM %.3f (mean image %.3f)", args.scene, name, m["mse"],

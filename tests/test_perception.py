@@ -17,17 +17,20 @@ from intphys.io.stores import atomic_store
 from intphys.perception.data import FrameSource, make_batch, split_trajectories, train_val_frames
 from intphys.perception.model import (
     N_LABELS,
+    PixelNeRF,
     build_model,
     class_to_label,
     label_to_class,
     positional_encoding,
     project_points,
     sample_features,
+    sample_features_naive,
 )
 from intphys.perception.rays import (
     box_interval,
     composite,
     composite_naive,
+    pdf_samples,
     pixel_rays,
     stratified_samples,
 )
@@ -59,11 +62,26 @@ def test_projection_matches_the_contract_and_rays_invert_it():
 
 def test_bilinear_feature_sampling_on_a_hand_made_map():
     # a 2 x 2 feature map over a 4 x 4 image: feature cell (i, j) covers pixels 2i..2i+1
-    f = torch.tensor([[1.0, 2.0], [3.0, 4.0]]).reshape(1, 1, 1, 2, 2)
+    f = torch.tensor([[1.0, 2.0], [3.0, 4.0]]).reshape(1, 1, 2, 2, 1)
     uv = torch.tensor([[[[1.0, 1.0], [3.0, 1.0], [2.0, 2.0], [1.0, 3.0], [0.0, 0.0], [9.0, 9.0]]]])
-    out = sample_features(f, uv, 4, 4)[0, 0, :, 0]
     # cell centres at pixels 1 and 3; halfway is the mean; outside clamps to the border
-    np.testing.assert_allclose(out.numpy(), [1.0, 2.0, 2.5, 3.0, 1.0, 4.0], atol=1e-6)
+    for sample in (sample_features, sample_features_naive):
+        out = sample(f, uv, 4, 4)[0, 0, :, 0]
+        np.testing.assert_allclose(out.numpy(), [1.0, 2.0, 2.5, 3.0, 1.0, 4.0], atol=1e-6)
+
+
+def test_feature_sampling_agrees_with_grid_sample_values_and_gradients():
+    g = torch.Generator().manual_seed(3)
+    for h, w in ((5, 7), (1, 4), (6, 1)):
+        f = torch.randn(2, 3, h, w, 4, generator=g, requires_grad=True)
+        uv = torch.rand(2, 3, 40, 2, generator=g) * torch.tensor([18.0, 14.0]) - 2.0  # some outside the image
+        out = sample_features(f, uv, 14, 10)
+        ref = sample_features_naive(f, uv, 14, 10)
+        torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+        weights = torch.randn(out.shape, generator=g)
+        (grad,) = torch.autograd.grad((out * weights).sum(), f)
+        (grad_ref,) = torch.autograd.grad((ref * weights).sum(), f)
+        torch.testing.assert_close(grad, grad_ref, atol=1e-5, rtol=1e-5)
 
 
 def test_box_interval_and_stratified_samples():
@@ -97,6 +115,21 @@ def test_volume_rendering_of_a_known_density_gives_the_analytic_transmittance():
     assert w[t < 1.0].abs().max() == 0
 
 
+def test_fine_samples_follow_the_coarse_weights():
+    t = torch.tensor([[0.0, 1.0, 2.0, 3.0]])
+    far = torch.tensor([4.0])
+    # all the weight in the third interval [2, 3]: every fine sample lands there
+    w = torch.tensor([[0.0, 0.0, 1.0, 0.0]])
+    fine = pdf_samples(t, w, far, 8, torch.Generator().manual_seed(0))
+    assert ((fine >= 2.0) & (fine <= 3.0)).all()
+    # equal weights: the quantiles of a uniform density over [0, 4], evenly spaced
+    fine = pdf_samples(t, torch.ones(1, 4), far, 4, None)
+    np.testing.assert_allclose(fine.numpy(), [[0.5, 1.5, 2.5, 3.5]], atol=1e-3)
+    # half the weight in each of two intervals: half the quantiles in each
+    fine = pdf_samples(t, torch.tensor([[1.0, 0.0, 0.0, 1.0]]), far, 4, None)
+    np.testing.assert_allclose(fine.numpy(), [[0.25, 0.75, 3.25, 3.75]], atol=1e-3)
+
+
 def test_composite_matches_its_naive_reference():
     g = torch.Generator().manual_seed(1)
     sig = torch.rand(3, 5, 17, generator=g) * 4
@@ -124,11 +157,11 @@ def test_building_the_model_opens_no_network_connection(monkeypatch):
     monkeypatch.setattr(socket.socket, "connect", refuse)
     monkeypatch.setattr(socket, "create_connection", refuse)
     p = load_params(REPO / "params.yaml")
-    model = build_model(p.perception.sizes["tiny"], p.perception)
+    model = build_model(p.perception.sizes["tiny"], p.perception, "FluidPour")
     assert sum(x.numel() for x in model.parameters()) > 1e6
     bad = dataclasses.replace(p.perception, encoder_weights="/no/such/weights.pt")
     with pytest.raises(FileNotFoundError, match="perception.encoder_weights"):
-        build_model(p.perception.sizes["tiny"], bad)
+        build_model(p.perception.sizes["tiny"], bad, "FluidPour")
 
 
 # --- training ---------------------------------------------------------------------
@@ -249,3 +282,28 @@ def test_non_finite_loss_stops_with_the_step_and_term_and_keeps_the_last_checkpo
     with pytest.raises(TrainingError, match=r"step 5: the rgb loss is nan"):
         tr.run()
     assert torch.load(tmp_path / "n.pt", weights_only=False)["step"] == 3
+
+
+def test_mask_carving_empties_points_on_the_background_of_any_input_view():
+    p = load_params(REPO / "params.yaml")
+    w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], 6, 16))
+    views = [0, 1, 3, 4]
+    torch.manual_seed(0)
+    carved = PixelNeRF(16, 2, 1, 2, 1.0, carve_above=0.02).eval()
+    plain = PixelNeRF(16, 2, 1, 2, 1.0).eval()
+    plain.load_state_dict(carved.state_dict())
+    images = torch.rand(1, 4, 3, 16, 16)
+    pts = torch.tensor([[[0.0, 0.0, 0.3], [0.0, 0.0, 0.3], [0.0, 0.0, 0.01]]])
+    uv, _ = project_points(pts, w2c[views], K[views])
+    masks = torch.full((1, 4, 16, 16), 1, dtype=torch.long)  # all fluid
+    with torch.no_grad():
+        ref = plain.query(plain.encode(images, masks), w2c[views], K[views], (16, 16), pts)[1]
+        full = carved.query(carved.encode(images, masks), w2c[views], K[views], (16, 16), pts)[1]
+        torch.testing.assert_close(full, ref)  # everything foreground: nothing carved
+        # the point's pixel (and its neighbours: the mask is dilated by one) is background in view 1
+        c, r = (int(x) for x in uv[0, 1, 0])
+        masks[0, 1, max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3] = 0
+        out = carved.query(carved.encode(images, masks), w2c[views], K[views], (16, 16), pts)[1]
+        ref = plain.query(plain.encode(images, masks), w2c[views], K[views], (16, 16), pts)[1]
+    assert (ref > 0).all() and out[0, 0] == 0 and out[0, 1] == 0
+    torch.testing.assert_close(out[0, 2], ref[0, 2])  # below the table's margin: left alone

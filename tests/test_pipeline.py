@@ -13,7 +13,7 @@ from intphys.io.stores import open_store
 
 from .conftest import REPO, dvc
 
-STAGES = ["simulate", "render", "train_perception"]  # the stages that exist so far, in pipeline order
+STAGES = ["simulate", "render", "train_perception", "extract_points"]  # the stages that exist so far, in pipeline order
 
 
 def intphys_imports(path: Path, seen: set[Path] | None = None) -> set[Path]:
@@ -64,8 +64,42 @@ def test_tiny_pipeline_reproduces_every_stage(tiny_repo):
         assert (tiny_repo / "models" / "perception" / f"{scene}.pt").stat().st_size > 0
         assert (tiny_repo / "plots" / "perception" / scene / "reconstruction.png").stat().st_size > 0
         assert (tiny_repo / "dvclive" / "perception" / scene / "plots" / "metrics" / "train" / "loss.tsv").exists()
+        check_points_contract(tiny_repo, scene)
     lock = YAML(typ="safe").load((tiny_repo / "dvc.lock").read_text())
     assert {f"{stage}@{s}" for stage in STAGES for s in SCENES} <= set(lock["stages"])
+
+
+def check_points_contract(repo: Path, scene: str) -> None:
+    import numpy as np
+
+    from intphys.config import load_params
+    from intphys.labels import CUBE0, FLUID, GRANULAR
+    from intphys.points.store import read_points
+
+    p = load_params(repo / "params.yaml")
+    points = open_store(repo / "data" / "points" / f"{scene}.zarr", scene)
+    render = open_store(repo / "data" / "render" / f"{scene}.zarr", scene)
+    assert points.attrs["scale"] == "tiny"
+    assert sorted(points["trajectories"].group_keys()) == sorted(render["trajectories"].group_keys())
+    region = np.asarray(p.points.regions[scene])
+    allowed = {"FluidPour": {FLUID}, "FluidCubeShake": {FLUID} | {CUBE0 + k for k in range(3)},
+               "GranularPush": {GRANULAR}}[scene]  # fmt: skip
+    for tid in points["trajectories"].group_keys():
+        g = points[f"trajectories/{tid}"]
+        assert g["points"].dtype == np.float32 and g["labels"].dtype == np.uint8 and g["offsets"].dtype == np.int64
+        offsets = g["offsets"][...]
+        frames = render[f"trajectories/{tid}/rgb"].shape[0]
+        assert offsets.shape == (frames + 1,) and offsets[0] == 0 and (np.diff(offsets) >= 0).all()
+        assert offsets[-1] == g["points"].shape[0] == g["labels"].shape[0]
+        assert g.attrs["split"] == render[f"trajectories/{tid}"].attrs["split"]
+        for pts, labels in read_points(points, tid):
+            assert set(np.unique(labels).tolist()) <= allowed
+            assert ((pts >= region[0::2]) & (pts <= region[1::2])).all()
+    m = json.loads((repo / "metrics" / "points" / f"{scene}.json").read_text())
+    assert m["cells"]["queried_per_frame"] <= m["cells"]["grid"]
+    assert (repo / "plots" / "points" / scene / "points.png").stat().st_size > 0
+    header = (repo / "plots" / "points" / scene / "counts.csv").read_text().splitlines()[0]
+    assert header == "frame,fluid,granular,cube0,cube1,cube2"
 
 
 def test_second_repro_reruns_nothing(tiny_repo):

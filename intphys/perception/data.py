@@ -62,6 +62,7 @@ def train_val_frames(trajs: list[str], frames: int, stride: int) -> tuple[list[F
 @dataclass
 class Batch:
     images: torch.Tensor  # (B, Vin, 3, H, W) float in [0, 1]
+    masks: torch.Tensor  # (B, Vin, H, W) long contract labels of the input views
     pixels: torch.Tensor  # (B, R, 2) long (column, row)
     views: torch.Tensor  # (B, R) long: the target view of each ray
     rgb: torch.Tensor  # (B, R, 3) float in [0, 1]
@@ -78,10 +79,11 @@ def make_batch(
     """Input images of each frame and ``rays`` random rays of its target views, a share
     ``foreground`` of them through pixels whose mask is not background."""
     targets = [v for v in range(source.views) if v not in input_views]
-    imgs, pix, views, cols, labs = [], [], [], [], []
+    imgs, masks, pix, views, cols, labs = [], [], [], [], [], []
     for ref in refs:
         rgb, mask = source.get(ref)
         imgs.append(rgb[list(input_views)])
+        masks.append(mask[list(input_views)])
         tmask = mask[targets]  # (T, H, W)
         n_fg = int(round(rays * foreground))
         fg = np.flatnonzero(tmask.ravel() > 0)
@@ -96,6 +98,7 @@ def make_batch(
     images = torch.from_numpy(np.stack(imgs)).permute(0, 1, 4, 2, 3).float() / 255.0
     return Batch(
         images=images,
+        masks=torch.from_numpy(np.stack(masks)).long(),
         pixels=torch.from_numpy(np.stack(pix)).long(),
         views=torch.from_numpy(np.stack(views)).long(),
         rgb=torch.from_numpy(np.stack(cols)).float() / 255.0,

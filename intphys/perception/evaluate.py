@@ -17,17 +17,18 @@ from intphys.perception.rays import pixel_rays, render_rays
 
 @torch.no_grad()
 def render_views(
-    model: PixelNeRF, images: np.ndarray, views: list[int], w2c: torch.Tensor, K: torch.Tensor,
-    input_views: list[int], bounds: torch.Tensor, samples: int, chunk: int = 2048,
+    model: PixelNeRF, images: np.ndarray, masks: np.ndarray, views: list[int], w2c: torch.Tensor, K: torch.Tensor,
+    input_views: list[int], bounds: torch.Tensor, samples: int, fine_samples: int = 0, chunk: int = 2048,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Render ``views`` of one frame from its input images (Vin, H, W, 3) uint8:
+    """Render ``views`` of one frame from its input images (Vin, H, W, 3) and masks (Vin,
+    H, W) uint8:
     rgb (len(views), H, W, 3) uint8 and labels (len(views), H, W) uint8 (contract labels)."""
     model.eval()
     dev = next(model.parameters()).device
     w2c, K, bounds = w2c.to(dev), K.to(dev), bounds.to(dev)
     h, w = images.shape[1:3]
     x = torch.from_numpy(images).permute(0, 3, 1, 2).float()[None].to(dev) / 255.0
-    feats = model.encode(x)
+    feats = model.encode(x, torch.from_numpy(masks).long()[None].to(dev))
     rows, cols = torch.meshgrid(torch.arange(h, device=dev), torch.arange(w, device=dev), indexing="ij")
     pixels = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
     rgb_out, lab_out = [], []
@@ -37,7 +38,7 @@ def render_views(
             px = pixels[s : s + chunk]
             o, d = pixel_rays(px, w2c[v], K[v])
             out = render_rays(model, feats, w2c[input_views], K[input_views], (w, h), o[None], d[None], bounds,
-                              samples, None)  # fmt: skip
+                              samples, None, fine_samples)  # fmt: skip
             rgb_parts.append(out["rgb"][0])
             lab_parts.append(class_to_label(out["labels"][0].argmax(-1)))
         rgb_out.append(torch.cat(rgb_parts).reshape(h, w, 3))
@@ -74,7 +75,7 @@ def eval_refs(source: FrameSource, per_traj: int) -> list[FrameRef]:
 
 def evaluate_split(
     model: PixelNeRF, source: FrameSource, refs: list[FrameRef], mean_img: np.ndarray, w2c: torch.Tensor,
-    K: torch.Tensor, input_views: list[int], bounds: torch.Tensor, samples: int,
+    K: torch.Tensor, input_views: list[int], bounds: torch.Tensor, samples: int, fine_samples: int = 0,
 ) -> tuple[dict[str, float], list[tuple[np.ndarray, np.ndarray]]]:  # fmt: skip
     """Metrics over the held-out views of ``refs``, and (truth, reconstruction) pairs."""
     targets = [v for v in range(source.views) if v not in input_views]
@@ -82,7 +83,8 @@ def evaluate_split(
     pairs = []
     for ref in refs:
         rgb, mask = source.get(ref)
-        pred, lab = render_views(model, rgb[input_views], targets, w2c, K, input_views, bounds, samples)
+        pred, lab = render_views(model, rgb[input_views], mask[input_views], targets, w2c, K, input_views, bounds,
+                                 samples, fine_samples)  # fmt: skip
         for i, v in enumerate(targets):
             m["mse"].append(mse_255(pred[i], rgb[v]))
             m["ssim"].append(ssim(pred[i], rgb[v]))

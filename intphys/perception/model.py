@@ -87,14 +87,42 @@ def project_points(points: torch.Tensor, world_to_camera: torch.Tensor, K: torch
     return torch.stack([col, row], -1), z
 
 
+def _bilinear_corners(uv: torch.Tensor, h: int, w: int, width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat indices (..., 4) into an h x w map and bilinear weights (..., 4) of pixel
+    coordinates uv (..., 2) of a width x height image, clamped to the border."""
+    x = (uv[..., 0] * (w / width) - 0.5).clamp(0, w - 1)
+    y = (uv[..., 1] * (h / height) - 0.5).clamp(0, h - 1)
+    x0, y0 = x.floor().clamp(max=max(w - 2, 0)), y.floor().clamp(max=max(h - 2, 0))
+    fx, fy = x - x0, y - y0
+    dx, dy = min(1, w - 1), min(1, h - 1) * w
+    i00 = y0.long() * w + x0.long()
+    idx = torch.stack([i00, i00 + dx, i00 + dy, i00 + dy + dx], -1)
+    wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return idx, wts
+
+
 def sample_features(feats: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """Bilinear features at pixel coordinates: feats (B, V, C, h, w) of images W x H,
-    uv (B, V, P, 2) in image pixels -> (B, V, P, C). Pixel (column c, row r) has its
-    centre at c + 0.5, r + 0.5; outside the image the border value is used."""
-    b, v, c, h, w = feats.shape
+    """Bilinear features at pixel coordinates: channel-last maps feats (B, V, h, w, C) of
+    images W x H, uv (B, V, P, 2) in image pixels -> (B, V, P, C). Pixel (column c, row
+    r) has its centre at c + 0.5, r + 0.5; outside the image the border value is used.
+
+    An ``embedding_bag`` over the four corners: on the CPU its backward (a scatter of
+    rows) is about twice as fast as ``grid_sample``'s, which was a third of a training
+    step; ``sample_features_naive`` is the ``grid_sample`` reference."""
+    b, v, h, w, c = feats.shape
+    idx, wts = _bilinear_corners(uv, h, w, width, height)
+    idx = idx + (torch.arange(b * v, device=uv.device) * (h * w)).reshape(b, v, 1, 1)
+    out = F.embedding_bag(idx.reshape(-1, 4), feats.reshape(-1, c), per_sample_weights=wts.reshape(-1, 4).to(feats),
+                          mode="sum")  # fmt: skip
+    return out.reshape(b, v, -1, c)
+
+
+def sample_features_naive(feats: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """``sample_features`` by ``grid_sample`` (reference)."""
+    b, v, h, w, c = feats.shape
     grid = torch.stack([uv[..., 0] / width * 2.0 - 1.0, uv[..., 1] / height * 2.0 - 1.0], -1)
     out = F.grid_sample(
-        feats.reshape(b * v, c, h, w), grid.reshape(b * v, -1, 1, 2), mode="bilinear",
+        feats.permute(0, 1, 4, 2, 3).reshape(b * v, c, h, w), grid.reshape(b * v, -1, 1, 2), mode="bilinear",
         padding_mode="border", align_corners=False,
     )  # fmt: skip
     return out.reshape(b, v, c, -1).permute(0, 1, 3, 2)
@@ -114,9 +142,10 @@ class ResnetBlock(nn.Module):
 class PixelNeRF(nn.Module):
     def __init__(
         self, width: int, blocks: int, combine_block: int, pe_frequencies: int, pe_scale: float,
-        encoder_weights: str | None = None,
+        encoder_weights: str | None = None, carve_above: float | None = None,
     ) -> None:  # fmt: skip
         super().__init__()
+        self.carve_above = carve_above
         self.encoder = SpatialEncoder(encoder_weights)
         self.pe_frequencies, self.pe_scale, self.combine_block = pe_frequencies, pe_scale, combine_block
         d_in = 3 + 6 * pe_frequencies
@@ -127,16 +156,29 @@ class PixelNeRF(nn.Module):
         # model at a fraction of the cost of mapping every sampled point's 512 features.
         self.width = width
         self.lin_z = nn.Conv2d(SpatialEncoder.channels, width * combine_block, 1)
+        # The encoder's finest map has half the image's resolution, too coarse for the
+        # edges of a 64-pixel view; the input pixels themselves (colour and the one-hot
+        # colour-prior mask) enter through a second map at full resolution.
+        self.lin_pixel = nn.Conv2d(3 + N_LABELS, width * combine_block, 1)
         self.blocks = nn.ModuleList(ResnetBlock(width) for _ in range(blocks))
         self.head = nn.Linear(width, 4 + N_LABELS)
         self.background = nn.Parameter(torch.zeros(3))  # colour (logit) of rays that leave the volume empty
 
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, V, 3, H, W) in [0, 1] -> per-block feature maps (B, V, combine_block
-        * width, H/2, W/2)."""
-        b, v = images.shape[:2]
-        f = self.lin_z(self.encoder(images.flatten(0, 1)))
-        return f.reshape(b, v, *f.shape[1:])
+    def encode(self, images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+        """images (B, V, 3, H, W) in [0, 1], masks (B, V, H, W) contract labels -> the
+        per-block feature inputs of every pixel, channel-last (B, V, H, W, combine_block
+        * width): the encoder's maps upsampled bilinearly to full resolution plus the
+        pixels' own term."""
+        b, v, _, h, w = images.shape
+        x = images.flatten(0, 1)
+        f = F.interpolate(self.lin_z(self.encoder(x)), size=(h, w), mode="bilinear", align_corners=False)
+        onehot = F.one_hot(label_to_class(masks.flatten(0, 1)), N_LABELS).permute(0, 3, 1, 2).to(x)
+        f = f + self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
+        if self.carve_above is not None:
+            # the masks' foreground, dilated by a pixel, rides along as a last channel
+            fg = F.max_pool2d((masks.flatten(0, 1) > 0).to(x)[:, None], 3, stride=1, padding=1)
+            f = torch.cat([f, fg], 1)
+        return f.permute(0, 2, 3, 1).reshape(b, v, h, w, -1)
 
     def query(
         self, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
@@ -155,14 +197,24 @@ class PixelNeRF(nn.Module):
                 h = h + z[..., i * self.width : (i + 1) * self.width]
             h = block(h)
         if self.combine_block == len(self.blocks):
-            h = h.mean(1)
+            h = h.mean(1)  # pool the views
         out = self.head(F.relu(h))
-        return torch.sigmoid(out[..., :3]), F.softplus(out[..., 3] - 1.0), out[..., 4:]
+        sigma = F.softplus(out[..., 3] - 1.0)
+        if self.carve_above is not None:
+            # visual hull: above the table, a point on the background of any input view is empty
+            hull = z[..., -1].amin(1).clamp(0.0, 1.0)
+            sigma = sigma * torch.where(points[..., 2] > self.carve_above, hull, torch.ones_like(hull))
+        return torch.sigmoid(out[..., :3]), sigma, out[..., 4:]
 
 
-def build_model(size, perception) -> PixelNeRF:
-    """The model of a ``PerceptionSizeParams`` and ``PerceptionParams``."""
+CARVE_ABOVE = 0.02
+"""Mask carving leaves points below this height (the table top is z = 0) alone: the
+table is background in the masks."""
+
+
+def build_model(size, perception, scene: str) -> PixelNeRF:
+    """The model of a ``PerceptionSizeParams`` and ``PerceptionParams`` for ``scene``."""
     return PixelNeRF(
         size.width, size.blocks, size.combine_block, perception.pe_frequencies, perception.pe_scale,
-        perception.encoder_weights or None,
+        perception.encoder_weights or None, carve_above=CARVE_ABOVE if perception.mask_carving[scene] else None,
     )  # fmt: skip

@@ -51,6 +51,28 @@ def stratified_samples(
     return near[..., None] + (far - near)[..., None] * (u + jitter) / n
 
 
+def pdf_samples(
+    t: torch.Tensor, weights: torch.Tensor, far: torch.Tensor, n: int, generator: torch.Generator | None
+) -> torch.Tensor:
+    """(..., n) depths drawn from the piecewise-constant density of ``weights`` (..., S)
+    over the intervals [t_i, t_i+1] (the last ends at ``far``), by inverting its CDF
+    (NeRF's hierarchical sampling); evenly spaced quantiles when ``generator`` is None."""
+    edges = torch.cat([t, far[..., None]], -1)  # (..., S + 1)
+    w = weights + 1e-5  # an empty ray samples uniformly
+    cdf = torch.cumsum(w / w.sum(-1, keepdim=True), -1)
+    cdf = torch.cat([torch.zeros_like(cdf[..., :1]), cdf], -1)
+    if generator is None:
+        u = (torch.arange(n, dtype=t.dtype, device=t.device) + 0.5) / n
+        u = u.expand(*t.shape[:-1], n).contiguous()
+    else:
+        u = torch.rand((*t.shape[:-1], n), generator=generator, dtype=t.dtype, device=t.device)
+    i = torch.searchsorted(cdf, u, right=True).clamp(1, cdf.shape[-1] - 1)
+    c0, c1 = cdf.gather(-1, i - 1), cdf.gather(-1, i)
+    e0, e1 = edges.gather(-1, i - 1), edges.gather(-1, i)
+    frac = (u - c0) / (c1 - c0).clamp_min(1e-10)
+    return e0 + frac.clamp(0, 1) * (e1 - e0)
+
+
 def composite(
     sigma: torch.Tensor, values: torch.Tensor, t: torch.Tensor, far: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -82,10 +104,12 @@ def composite_naive(sigma, values, t, far):
 def render_rays(
     model, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
     origins: torch.Tensor, dirs: torch.Tensor, bounds: torch.Tensor, samples: int,
-    generator: torch.Generator | None,
+    generator: torch.Generator | None, fine_samples: int = 0,
 ) -> dict[str, torch.Tensor]:  # fmt: skip
     """Render rays (B, R, 3) of B scenes through the field conditioned on ``feats`` (the
-    encoded input views, whose cameras are ``world_to_camera`` and ``K``).
+    encoded input views, whose cameras are ``world_to_camera`` and ``K``). With
+    ``fine_samples``, a first pass without gradients gives the weights from which they are
+    drawn, and the coarse and fine samples together are rendered (one field for both).
 
     Returns rgb (B, R, 3), label probabilities (B, R, N_LABELS) (what leaves the volume
     empty counts as background), depth (B, R) and the final transmittance (B, R)."""
@@ -94,6 +118,16 @@ def render_rays(
     near, far = box_interval(origins, dirs, bounds)
     t = stratified_samples(near, far, samples, generator)  # (B, R, S)
     b, r, s = t.shape
+    if fine_samples:
+        with torch.no_grad():
+            pts = origins[..., None, :] + t[..., None] * dirs[..., None, :]
+            _, sigma, _ = model.query(feats, world_to_camera, K, image_size, pts.reshape(b, r * s, 3))
+            delta = torch.diff(t, dim=-1, append=far[..., None])
+            alpha = 1.0 - torch.exp(-sigma.reshape(b, r, s) * delta)
+            trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], -1), -1)
+            fine = pdf_samples(t, alpha * trans[..., :-1], far, fine_samples, generator)
+        t = torch.sort(torch.cat([t, fine], -1), -1).values
+        s = t.shape[-1]
     pts = origins[..., None, :] + t[..., None] * dirs[..., None, :]
     rgb, sigma, logits = model.query(feats, world_to_camera, K, image_size, pts.reshape(b, r * s, 3))
     values = torch.cat([rgb.reshape(b, r, s, 3), torch.softmax(logits, -1).reshape(b, r, s, N_LABELS)], -1)

@@ -24,7 +24,7 @@ import torch
 from intphys.config import Params
 from intphys.perception.data import Batch, FrameRef, FrameSource, make_batch
 from intphys.perception.model import PixelNeRF, build_model, label_to_class
-from intphys.perception.rays import pixel_rays, render_rays
+from intphys.perception.rays import box_interval, pixel_rays, render_rays
 
 log = logging.getLogger("intphys.perception")
 
@@ -40,6 +40,7 @@ def training_config(p: Params, scene: str, width: int, height: int) -> dict[str,
     for k in ("device", "threads", "sizes"):
         per.pop(k)
     per["bounds"] = list(p.perception.bounds[scene])
+    per["mask_carving"] = p.perception.mask_carving[scene]
     size = dataclasses.asdict(p.perception.sizes[p.scale])
     for k in RESUMABLE:
         size.pop(k)
@@ -81,16 +82,40 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 def batch_loss(
     model: PixelNeRF, batch: Batch, w2c: torch.Tensor, K: torch.Tensor, input_views: list[int],
     bounds: torch.Tensor, samples: int, label_weight: float, generator: torch.Generator | None,
+    fine_samples: int = 0,
 ) -> dict[str, torch.Tensor]:  # fmt: skip
     """Photometric L2 and rendered-label cross-entropy on a batch's target rays."""
-    feats = model.encode(batch.images)
+    feats = model.encode(batch.images, batch.masks)
     o, d = pixel_rays(batch.pixels, w2c[batch.views], K[batch.views])
     size = (batch.images.shape[-1], batch.images.shape[-2])
-    out = render_rays(model, feats, w2c[input_views], K[input_views], size, o, d, bounds, samples, generator)
+    out = render_rays(model, feats, w2c[input_views], K[input_views], size, o, d, bounds, samples, generator,
+                      fine_samples)  # fmt: skip
     rgb = torch.mean((out["rgb"] - batch.rgb) ** 2)
     target = label_to_class(batch.labels)
     label = -torch.log(out["labels"].gather(-1, target[..., None]).clamp_min(1e-6)).mean()
     return {"rgb": rgb, "label": label, "total": rgb + label_weight * label}
+
+
+def background_colour(
+    source: FrameSource, refs: list[FrameRef], w2c: torch.Tensor, K: torch.Tensor, views: list[int],
+    bounds: torch.Tensor,
+) -> torch.Tensor | None:  # fmt: skip
+    """Median colour (3,) in [0, 1] of the pixels of ``views`` whose rays miss the
+    bounds, over ``refs``; None when every ray meets them. Those pixels show only the
+    background, which the field starts from: Adam moves a parameter by about the
+    learning rate per step, too slowly to learn it from 0.5 in a short run."""
+    h, w = source.height, source.width
+    rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    pix = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
+    miss = []
+    for v in views:
+        o, d = pixel_rays(pix, w2c[v], K[v])
+        near, far = box_interval(o, d, bounds)
+        miss.append((far - near <= 0).reshape(h, w).numpy())
+    if not any(m.any() for m in miss):
+        return None
+    colours = [source.get(r)[0][v][miss[i]] for r in refs for i, v in enumerate(views)]
+    return torch.from_numpy(np.median(np.concatenate(colours), 0).astype(np.float32) / 255.0)
 
 
 def psnr(mse: float) -> float:
@@ -155,7 +180,15 @@ class Trainer:
         self.world_to_camera, self.intrinsics = self.world_to_camera.to(dev), self.intrinsics.to(dev)
         torch.manual_seed(p.seed)
         random.seed(p.seed)
-        self.model = build_model(self.size, p.perception).to(dev)
+        self.model = build_model(self.size, p.perception, self.scene)
+        targets = [v for v in range(self.source.views) if v not in self.input_views]
+        step = max(1, len(self.train_frames) // 64)
+        bg = background_colour(self.source, self.train_frames[::step], self.world_to_camera.cpu(),
+                                self.intrinsics.cpu(), targets, self.bounds.cpu())  # fmt: skip
+        if bg is not None:
+            with torch.no_grad():
+                self.model.background.copy_(torch.logit(bg.clamp(0.02, 0.98)))
+        self.model = self.model.to(dev)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate)
         # torch counts "bad" checks beyond the patience; the paper reduces on the 3rd
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -165,11 +198,12 @@ class Trainer:
         self.gen = torch.Generator(device=dev).manual_seed(p.seed)
         self.step = 0
         self.best_val = math.inf
-        # a fixed validation batch: the same rays at every check
+        # a fixed validation batch: the same rays at every check, 4x a step's per frame,
+        # so that the learning-rate schedule follows the model and not the draw
         vrng = np.random.default_rng(np.random.SeedSequence([p.seed, 777]))
         n_val = min(8, len(self.val_frames))
         refs = [self.val_frames[i] for i in sorted(vrng.choice(len(self.val_frames), n_val, replace=False))]
-        self.val_batch = make_batch(self.source, refs, p.perception.input_views, self.size.rays_per_frame,
+        self.val_batch = make_batch(self.source, refs, p.perception.input_views, 4 * self.size.rays_per_frame,
                                     p.perception.foreground_fraction, vrng).to(dev)  # fmt: skip
 
     # --- state ------------------------------------------------------------------
@@ -207,7 +241,8 @@ class Trainer:
     def loss(self, batch: Batch, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
         pp = self.params.perception
         return batch_loss(self.model, batch, self.world_to_camera, self.intrinsics, self.input_views, self.bounds,
-                          self.size.samples_per_ray, pp.label_loss_weight, generator)  # fmt: skip
+                          self.size.samples_per_ray, pp.label_loss_weight, generator,
+                          self.size.fine_samples_per_ray)  # fmt: skip
 
     def validate(self) -> float:
         self.model.eval()

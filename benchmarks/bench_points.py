@@ -1,0 +1,120 @@
+"""Point extraction speed: wall time per frame (encode, visual hull, coarse pass, dense
+query, threshold, labels, farthest point sampling) on real frames of the render store.
+
+- default: the trained default-scale field (models/perception/<Scene>.pt) on the default
+  grid, with and without the coarse pass, and the occupied cells the coarse pass loses;
+- paper: the paper's sizes, a 5 x 512 field (3 blocks per view) conditioned on all 6
+  views on a 40^3 grid (70^3 for GranularPush), untrained (its weights change which cells
+  are occupied, not the cost of a query), against a dense query of the whole grid.
+
+    python benchmarks/bench_points.py [--scene FluidCubeShake] [--frames 10] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from intphys.config import load_params  # noqa: E402
+from intphys.perception.data import split_trajectories  # noqa: E402
+from intphys.perception.model import PixelNeRF  # noqa: E402
+from intphys.points.extract import extract_frame, query_field  # noqa: E402
+from intphys.points.run import extract_settings, load_perception  # noqa: E402
+from intphys.render.store import open_render, read_cameras  # noqa: E402
+
+
+def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, list[tuple]]:
+    """Median seconds per frame over ``frames`` and each frame's result."""
+    times, out = [], []
+    for f in frames:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            x = torch.from_numpy(rgb[f, views]).permute(0, 3, 1, 2).float()[None] / 255.0
+            feats = model.encode(x, torch.from_numpy(masks[f, views]).long()[None])
+            res = extract_frame(model, feats, w2c[views], K[views], masks[f, views], rgb.shape[3:1:-1], st)
+        times.append(time.perf_counter() - t0)
+        out.append(res)
+    return statistics.median(times), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default="FluidCubeShake")
+    ap.add_argument("--frames", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    p = load_params(ROOT / "params.yaml")
+    root = open_render(ROOT / "data" / "render" / f"{args.scene}.zarr", args.scene)
+    w2c, K = read_cameras(root)
+    tid = split_trajectories(root)["test"][0]
+    g = root[f"trajectories/{tid}"]
+    rgb, masks = g["rgb"][...], g["mask"][...]
+    frames = np.linspace(0, len(rgb) - 1, args.frames).round().astype(int)
+    report: dict = {"scene": args.scene, "threads": args.threads, "frames": len(frames), "trajectory": tid}
+
+    # default scale, the trained field
+    st = extract_settings(p, args.scene)
+    ckpt = ROOT / "models" / "perception" / f"{args.scene}.pt"
+    if ckpt.is_file():
+        model = load_perception(ckpt, p, args.scene, root.attrs["width"], root.attrs["height"])
+        views = list(p.perception.input_views)
+        t_coarse, res_c = time_frames(model, rgb, masks, w2c, K, views, st, frames)
+        t_hull, res_h = time_frames(model, rgb, masks, w2c, K, views, dataclasses.replace(st, coarse_factor=1),
+                                    frames)  # fmt: skip
+        full = dataclasses.replace(st, fps_ratio=1.0)
+        lost = []
+        for f in frames[: min(4, len(frames))]:
+            a = time_frames(model, rgb, masks, w2c, K, views, full, [f])[1][0][0]
+            b = time_frames(model, rgb, masks, w2c, K, views, dataclasses.replace(full, coarse_factor=1), [f])[1][0][0]
+            kept = {tuple(x) for x in np.round(a, 5)}
+            lost.append(1.0 - sum(tuple(x) in kept for x in np.round(b, 5)) / max(len(b), 1))
+        report["default"] = {
+            "grid": list(st.grid.shape),
+            "model": {"width": model.width, "blocks": len(model.blocks), "views": len(views)},
+            "s_per_frame_hull_and_coarse": round(t_coarse, 4),
+            "s_per_frame_hull_only": round(t_hull, 4),
+            "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_c])),
+            "queried_per_frame_hull_only": float(np.mean([r[2]["queried"] for r in res_h])),
+            "points_per_frame": float(np.mean([len(r[0]) for r in res_c])),
+            "occupied_cells_lost_by_coarse_pass": round(float(np.mean(lost)), 4),
+        }
+
+    # the paper's sizes: 5 x 512, 6 views, 40^3 (70^3 for GranularPush)
+    n = 70 if args.scene == "GranularPush" else 40
+    st_paper = dataclasses.replace(st, grid=dataclasses.replace(st.grid, shape=(n, n, n)),
+                                   fps_ratio=p.points.fps_ratio[args.scene]["paper"])  # fmt: skip
+    torch.manual_seed(0)
+    big = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale).eval()
+    views = list(range(len(w2c)))
+    t_paper, res_p = time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])
+    x = torch.from_numpy(rgb[frames[0], views]).permute(0, 3, 1, 2).float()[None] / 255.0
+    with torch.no_grad():
+        feats = big.encode(x, torch.from_numpy(masks[frames[0], views]).long()[None])
+        pts = st_paper.grid.centres()
+        t0 = time.perf_counter()
+        query_field(big, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
+        t_dense = time.perf_counter() - t0
+    report["paper"] = {
+        "grid": [n, n, n],
+        "model": {"width": 512, "blocks": 5, "combine_block": 3, "views": len(views)},
+        "s_per_frame_hull_and_coarse": round(t_paper, 4),
+        "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_p])),
+        "s_dense_query_of_the_grid": round(t_dense, 3),
+    }
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

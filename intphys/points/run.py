@@ -1,0 +1,135 @@
+"""What the extract_points stage does per trajectory: extraction of every frame, and the
+distances of the extracted points to the simulator's particles (evaluation only)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from intphys.config import Params
+from intphys.io.sim import MATERIAL_FLUID, MATERIAL_GRANULAR, MATERIAL_RIGID
+from intphys.labels import FLUID, GRANULAR, cube_label, label_name
+from intphys.perception.model import PixelNeRF, build_model
+from intphys.perception.train import config_diff, training_config
+from intphys.points.extract import ExtractSettings, Grid, extract_frame
+
+
+class CheckpointError(RuntimeError):
+    """A perception checkpoint that does not match the params."""
+
+
+def extract_settings(p: Params, scene: str) -> ExtractSettings:
+    pt = p.points
+    return ExtractSettings(
+        grid=Grid(tuple(pt.regions[scene]), tuple(pt.grid[scene][p.scale])),
+        threshold=pt.occupancy_threshold[p.scale],
+        coarse_factor=pt.coarse_factor,
+        coarse_occupancy=pt.coarse_occupancy,
+        fps_ratio=pt.fps_ratio[scene][p.scale],
+        min_points=pt.min_points,
+        chunk=pt.chunk,
+    )
+
+
+def load_perception(path, p: Params, scene: str, width: int, height: int) -> PixelNeRF:
+    """The trained field of a checkpoint, refused when it was trained under other params."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    diff = config_diff(state["config"], training_config(p, scene, width, height))
+    if diff:
+        raise CheckpointError(f"{path}: trained with other values of {', '.join(diff)}; rerun train_perception")
+    if state["step"] < p.perception.sizes[p.scale].steps:
+        raise CheckpointError(f"{path}: training stopped at step {state['step']}; rerun train_perception")
+    model = build_model(p.perception.sizes[p.scale], p.perception, scene)
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def true_labels(material: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """The contract label of every simulated particle: fluid, granular or cube k."""
+    out = np.zeros(len(material), np.uint8)
+    out[material == MATERIAL_FLUID] = FLUID
+    out[material == MATERIAL_GRANULAR] = GRANULAR
+    rigid = material == MATERIAL_RIGID
+    out[rigid] = cube_label(0) + instance[rigid]
+    return out
+
+
+@torch.no_grad()
+def extract_trajectory(
+    model: PixelNeRF, rgb: np.ndarray, masks: np.ndarray, w2c: np.ndarray, K: np.ndarray,
+    input_views: list[int], st: ExtractSettings,
+) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict[str, int]]:  # fmt: skip
+    """Points and labels of every frame of one trajectory from its rgb (F, V, H, W, 3)
+    and masks (F, V, H, W), and the summed cell counts of the tests."""
+    h, w = rgb.shape[2:4]
+    frames, stats = [], {"queried": 0, "occupied": 0}
+    iv = list(input_views)
+    for f in range(len(rgb)):
+        x = torch.from_numpy(rgb[f, iv]).permute(0, 3, 1, 2).float()[None] / 255.0
+        feats = model.encode(x, torch.from_numpy(masks[f, iv]).long()[None])
+        pts, labels, s = extract_frame(model, feats, w2c[iv], K[iv], masks[f, iv], (w, h), st)
+        frames.append((pts, labels))
+        for k in stats:
+            stats[k] += s[k]
+    return frames, stats
+
+
+@dataclass
+class Distances:
+    """Sums over frames of the mean nearest-neighbour distances (in particle spacings)
+    per label, and the frames where a label had no extracted point."""
+
+    e2t: dict[int, list[float]] = field(default_factory=dict)
+    t2e: dict[int, list[float]] = field(default_factory=dict)
+    missing: dict[int, int] = field(default_factory=dict)
+    frames: dict[int, int] = field(default_factory=dict)
+
+
+def frame_distances(
+    pts: np.ndarray, labels: np.ndarray, truth: np.ndarray, true_lab: np.ndarray, spacing: float, acc: Distances
+) -> None:  # fmt: skip
+    """Add one frame: for each label of the true particles, the mean distance from each
+    extracted point to the nearest true particle of that label, and back."""
+    for lab in np.unique(true_lab):
+        t = truth[true_lab == lab]
+        e = pts[labels == lab]
+        acc.frames[lab] = acc.frames.get(lab, 0) + 1
+        if len(e) == 0:
+            acc.missing[lab] = acc.missing.get(lab, 0) + 1
+            continue
+        acc.e2t.setdefault(lab, []).append(float(cKDTree(t).query(e)[0].mean()) / spacing)
+        acc.t2e.setdefault(lab, []).append(float(cKDTree(e).query(t)[0].mean()) / spacing)
+
+
+def cube_stability(frames: list[tuple[np.ndarray, np.ndarray]], cubes: list[int]) -> dict[int, dict[str, float]]:
+    """Per cube label: the coefficient of variation of its point count over the frames,
+    the smallest and largest count against the median, and the frames without a point."""
+    out = {}
+    for lab in cubes:
+        n = np.array([int((labels == lab).sum()) for _, labels in frames], float)
+        med = float(np.median(n))
+        out[lab] = {
+            "count_cv": float(n.std() / n.mean()) if n.mean() > 0 else 1e9,
+            "min_over_median": float(n.min() / med) if med > 0 else 0.0,
+            "max_over_median": float(n.max() / med) if med > 0 else 1e9,
+            "frames_without_points": int((n == 0).sum()),
+        }
+    return out
+
+
+def summarise(acc: Distances) -> dict[str, dict[str, float]]:
+    """Per label name: mean distances over frames (particle spacings) and missing frames."""
+    out = {}
+    for lab in sorted(acc.frames):
+        name = label_name(int(lab))
+        e2t, t2e = acc.e2t.get(lab, []), acc.t2e.get(lab, [])
+        out[name] = {
+            "extracted_to_true": float(np.mean(e2t)) if e2t else None,
+            "true_to_extracted": float(np.mean(t2e)) if t2e else None,
+            "frames": acc.frames[lab],
+            "frames_without_points": acc.missing.get(lab, 0),
+        }
+    return out

@@ -1,0 +1,219 @@
+"""Point extraction: grid, occupancy, visual hull, coarse pass, labels, farthest point sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from intphys.config import load_params
+from intphys.labels import BACKGROUND, FLUID, SHAPE, cube_label
+from intphys.perception.model import N_LABELS, label_to_class
+from intphys.perception.rays import pixel_rays
+from intphys.points.extract import ExtractSettings, Grid, candidate_cells, extract_frame, in_visual_hull, occupancy
+from intphys.points.fps import farthest_points, farthest_points_naive, sample_count
+from intphys.render.cameras import camera_rig
+
+from .conftest import REPO
+
+CENTRE, RADIUS = np.array([0.1, -0.2, 0.6]), 0.45
+
+
+class AnalyticField:
+    """A field of known density and labels: ``regions`` is a list of (centre, radius,
+    label); density ``sigma`` inside a ball, 0 outside."""
+
+    def __init__(self, regions, sigma=1e3):
+        self.regions, self.sigma, self.calls = regions, sigma, 0
+
+    def query(self, feats, w2c, K, image_size, x):
+        self.calls += x.shape[1]
+        sigma = torch.zeros(x.shape[:2])
+        logits = torch.full((*x.shape[:2], N_LABELS), -10.0)
+        logits[..., 0] = 0.0
+        for centre, radius, label in self.regions:
+            inside = (x - torch.tensor(centre, dtype=x.dtype)).norm(dim=-1) <= radius
+            sigma[inside] = self.sigma
+            cls = int(label_to_class(torch.tensor(label)))
+            logits[inside] = -10.0
+            logits[..., cls][inside] = 10.0
+        return torch.zeros(*x.shape[:2], 3), sigma, logits
+
+
+def cameras(size=48):
+    p = load_params(REPO / "params.yaml")
+    return camera_rig(p.render.cameras["FluidCubeShake"], 6, size)
+
+
+def silhouettes(w2c, K, size, regions):
+    """Masks (V, H, W) of the balls ``regions``: a pixel whose ray meets one takes its label."""
+    rows, cols = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    pix = torch.from_numpy(np.stack([cols.ravel(), rows.ravel()], -1))
+    masks = np.zeros((len(w2c), size, size), np.uint8)
+    for v in range(len(w2c)):
+        o, d = (a.numpy().astype(np.float64) for a in pixel_rays(pix, torch.from_numpy(w2c[v]), torch.from_numpy(K[v])))
+        for centre, radius, label in regions:
+            oc = o - np.asarray(centre)
+            b = (oc * d).sum(1)
+            hit = b**2 - ((oc**2).sum(1) - radius**2) >= 0
+            masks[v].reshape(-1)[hit] = label
+    return masks
+
+
+def settings(n=24, coarse=1, ratio=1.0, minimum=1):
+    return ExtractSettings(grid=Grid((-1.0, 1.0, -1.0, 1.0, 0.0, 1.4), (n, n, n)), threshold=0.99,
+                           coarse_factor=coarse, coarse_occupancy=0.5, fps_ratio=ratio, min_points=minimum,
+                           chunk=4096)  # fmt: skip
+
+
+def test_grid_centres_and_occupancy():
+    g = Grid((0.0, 2.0, 0.0, 1.0, -1.0, 1.0), (2, 1, 4))
+    c = g.centres()
+    assert c.shape == (8, 3)
+    np.testing.assert_allclose(c[0], [0.5, 0.5, -0.75])
+    np.testing.assert_allclose(c[-1], [1.5, 0.5, 0.75])
+    np.testing.assert_allclose(g.delta, (1.0 * 1.0 * 0.5) ** (1 / 3))
+    occ = occupancy(torch.tensor([0.0, -np.log(0.01) / 0.1]), 0.1)
+    np.testing.assert_allclose(occ.numpy(), [0.0, 0.99], atol=1e-6)
+
+
+@pytest.mark.parametrize("coarse", [1, 2, 3])
+def test_a_ball_of_density_is_extracted_within_one_cell(coarse):
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID)]
+    masks = silhouettes(w2c, K, 48, regions)
+    st = settings(coarse=coarse)
+    field = AnalyticField(regions)
+    pts, labels, stats = extract_frame(field, torch.zeros(1), w2c, K, masks, (48, 48), st)
+    cell = float(np.linalg.norm(st.grid.step))
+    r = np.linalg.norm(pts - CENTRE, axis=1)
+    assert (labels == FLUID).all() and (r <= RADIUS + cell / 2).all()
+    # every cell centre well inside the ball is found
+    centres = st.grid.centres()
+    inner = np.linalg.norm(centres - CENTRE, axis=1) <= RADIUS - cell / 2
+    found = {tuple(p) for p in np.round(pts, 5)}
+    assert all(tuple(c) in found for c in np.round(centres[inner], 5))
+    # the hull (and the coarse pass) spared most of the grid's queries
+    assert stats["queried"] < 0.25 * np.prod(st.grid.shape)
+
+
+def test_the_visual_hull_keeps_every_cell_of_the_objects_and_drops_background():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID)]
+    masks = silhouettes(w2c, K, 48, regions)
+    st = settings()
+    centres = st.grid.centres()
+    hull = in_visual_hull(centres, w2c, K, masks)
+    inside = np.linalg.norm(centres - CENTRE, axis=1) <= RADIUS
+    assert hull[inside].all()
+    assert not hull[np.linalg.norm(centres - CENTRE, axis=1) > 2 * RADIUS].any()
+    # all background: nothing is kept; a point behind every camera is never seen
+    assert not in_visual_hull(centres, w2c, K, np.zeros_like(masks)).any()
+    assert not in_visual_hull(np.array([[0.0, 0.0, 100.0]], np.float32), w2c, K, masks + 1).any()
+
+
+def test_the_coarse_pass_finds_what_the_dense_query_finds():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID), ((-0.6, 0.6, 0.3), 0.12, cube_label(0))]
+    masks = silhouettes(w2c, K, 48, regions)
+    dense = extract_frame(AnalyticField(regions), torch.zeros(1), w2c, K, masks, (48, 48), settings())
+    coarse_field = AnalyticField(regions)
+    coarse = extract_frame(coarse_field, torch.zeros(1), w2c, K, masks, (48, 48), settings(coarse=2))
+    np.testing.assert_array_equal(dense[0], coarse[0])
+    np.testing.assert_array_equal(dense[1], coarse[1])
+    assert coarse[2]["queried"] < dense[2]["queried"]
+
+
+def test_labels_come_from_the_field_and_shapes_and_background_are_dropped():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID), ((-0.6, 0.6, 0.3), 0.15, cube_label(1)), ((0.7, 0.7, 0.3), 0.15, SHAPE),
+               ((-0.6, -0.6, 0.3), 0.15, BACKGROUND)]  # fmt: skip
+    masks = silhouettes(w2c, K, 48, regions[:3])
+    masks[masks == 0] = SHAPE  # no carving: the labels alone must drop the shape and the background
+    pts, labels, _ = extract_frame(AnalyticField(regions), torch.zeros(1), w2c, K, masks, (48, 48), settings())
+    assert set(np.unique(labels)) == {FLUID, cube_label(1)}
+    cube = pts[labels == cube_label(1)]
+    assert len(cube) and (np.linalg.norm(cube - (-0.6, 0.6, 0.3), axis=1) <= 0.15 + 0.1).all()
+    fluid = pts[labels == FLUID]
+    assert (np.linalg.norm(fluid - CENTRE, axis=1) <= RADIUS + 0.1).all()
+
+
+def test_each_object_is_subsampled_to_its_ratio():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID), ((-0.6, 0.6, 0.3), 0.12, cube_label(0))]
+    masks = silhouettes(w2c, K, 48, regions)
+    full = extract_frame(AnalyticField(regions), torch.zeros(1), w2c, K, masks, (48, 48), settings())
+    part = extract_frame(AnalyticField(regions), torch.zeros(1), w2c, K, masks, (48, 48),
+                         settings(ratio=0.1, minimum=20))  # fmt: skip
+    for lab in (FLUID, cube_label(0)):
+        n = int((full[1] == lab).sum())
+        assert int((part[1] == lab).sum()) == sample_count(n, 0.1, 20)
+    # the kept points are a subset of the occupied cells
+    found = {tuple(p) for p in np.round(full[0], 5)}
+    assert all(tuple(p) in found for p in np.round(part[0], 5))
+
+
+def test_farthest_point_sampling_agrees_with_the_naive_reference():
+    rng = np.random.default_rng(4)
+    for n, m in ((500, 50), (2000, 300), (10, 10), (10, 30)):
+        x = rng.normal(size=(n, 3)).astype(np.float32)
+        np.testing.assert_array_equal(farthest_points(x, m), farthest_points_naive(x, m))
+    # the samples spread: the minimum pairwise distance beats that of a random subset
+    x = rng.random((3000, 3)).astype(np.float32)
+    pick = x[farthest_points(x, 100)]
+    rand = x[rng.choice(3000, 100, replace=False)]
+
+    def min_dist(p):
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+        return d[np.triu_indices(len(p), 1)].min()
+
+    assert min_dist(pick) > 2 * min_dist(rand)
+    # the result does not depend on the input order (up to the permutation)
+    perm = rng.permutation(3000)
+    np.testing.assert_array_equal(np.sort(perm[farthest_points(x[perm], 100)]), np.sort(farthest_points(x, 100)))
+    assert sample_count(1000, 0.05, 8) == 50 and sample_count(100, 0.05, 8) == 8 and sample_count(5, 0.05, 8) == 5
+
+
+def test_candidate_cells_without_a_coarse_pass_are_the_hull():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID)]
+    masks = silhouettes(w2c, K, 48, regions)
+    st = settings()
+    idx = candidate_cells(AnalyticField(regions), torch.zeros(1), None, None, (48, 48), w2c, K, masks, st)
+    hull = in_visual_hull(st.grid.centres(), w2c, K, masks)
+    assert len(idx) == hull.sum()
+
+
+# --- the stage's refusals -------------------------------------------------------------
+def run_extract(repo, scene, out, params=None, checkpoint=None):
+    import subprocess
+    import sys
+
+    cmd = [
+        sys.executable, str(repo / "stages" / "extract_points.py"), "--scene", scene,
+        "--params", str(params or repo / "params.yaml"), "--render", str(repo / "data" / "render" / f"{scene}.zarr"),
+        "--sim", str(repo / "data" / "sim" / f"{scene}.zarr"),
+        "--checkpoint", str(checkpoint or repo / "models" / "perception" / f"{scene}.pt"),
+        "--out", str(out), "--metrics", str(out.with_suffix(".json")), "--plots", str(out.with_suffix(".plots")),
+    ]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True)
+
+
+def test_extract_points_refuses_a_missing_or_mismatched_checkpoint_before_any_work(tiny_repo, tmp_path):
+    scene = "FluidCubeShake"
+    out = tmp_path / "points.zarr"
+    res = run_extract(tiny_repo, scene, out, checkpoint=tmp_path / "none.pt")
+    assert res.returncode == 2 and "no such checkpoint" in res.stderr
+    # a field trained under other perception params is refused, naming the key
+    text = (tiny_repo / "params.yaml").read_text()
+    assert "  label_loss_weight: 0.05" in text
+    other = tmp_path / "params.yaml"
+    other.write_text(text.replace("  label_loss_weight: 0.05", "  label_loss_weight: 0.07"))
+    res = run_extract(tiny_repo, scene, out, params=other)
+    assert res.returncode == 2 and "perception.label_loss_weight" in res.stderr
+    # bad params name their key
+    other.write_text(text.replace("coarse_factor: 2", "coarse_factor: 0"))
+    res = run_extract(tiny_repo, scene, out, params=other)
+    assert res.returncode == 2 and "points.coarse_factor" in res.stderr
+    assert not out.exists() and not list(tmp_path.glob(".points.zarr.tmp-*"))
+    assert not out.with_suffix(".json").exists()

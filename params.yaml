@@ -196,7 +196,7 @@ perception:
 points:
   workers: 2
   threads_per_worker: 1
-  occupancy_threshold: {tiny: 0.3, default: 0.99, paper: 0.99}  # 1 - exp(-sigma delta) of a kept cell (paper: 0.99)
+  occupancy_threshold: {tiny: 0.3, default: 0.5, paper: 0.99}  # 1 - exp(-sigma delta) of a kept cell (paper: 0.99; see README)
   coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
   coarse_occupancy: 0.5             # blocks denser than this (and their neighbours) are queried in full
   min_points: 8                     # per object, after farthest point sampling

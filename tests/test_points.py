@@ -217,3 +217,19 @@ def test_extract_points_refuses_a_missing_or_mismatched_checkpoint_before_any_wo
     assert res.returncode == 2 and "points.coarse_factor" in res.stderr
     assert not out.exists() and not list(tmp_path.glob(".points.zarr.tmp-*"))
     assert not out.with_suffix(".json").exists()
+
+
+def test_pack_and_unpack_frames_round_trip():
+    from intphys.points.store import pack_frames, unpack_frames
+
+    rng = np.random.default_rng(0)
+    frames = [(rng.random((n, 3)).astype(np.float32), rng.integers(0, 12, n).astype(np.uint8)) for n in (3, 0, 5)]
+    points, labels, offsets = pack_frames(frames)
+    assert points.shape == (8, 3) and labels.shape == (8,) and offsets.tolist() == [0, 3, 3, 8]
+    back = unpack_frames(points, labels, offsets)
+    assert len(back) == 3
+    for (p0, l0), (p1, l1) in zip(frames, back, strict=True):
+        np.testing.assert_array_equal(p0, p1)
+        np.testing.assert_array_equal(l0, l1)
+    empty = pack_frames([])
+    assert empty[0].shape == (0, 3) and empty[2].tolist() == [0]

@@ -40,8 +40,7 @@ def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, li
     for f in frames:
         t0 = time.perf_counter()
         with torch.no_grad():
-            x = torch.from_numpy(rgb[f, views]).permute(0, 3, 1, 2).float()[None] / 255.0
-            feats = model.encode(x, torch.from_numpy(masks[f, views]).long()[None])
+            feats = model.encode_frame(rgb[f, views], masks[f, views])
             res = extract_frame(model, feats, w2c[views], K[views], masks[f, views], rgb.shape[3:1:-1], st)
         times.append(time.perf_counter() - t0)
         out.append(res)
@@ -99,9 +98,8 @@ def main() -> None:
     big = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale).eval()
     views = list(range(len(w2c)))
     t_paper, res_p = time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])
-    x = torch.from_numpy(rgb[frames[0], views]).permute(0, 3, 1, 2).float()[None] / 255.0
     with torch.no_grad():
-        feats = big.encode(x, torch.from_numpy(masks[frames[0], views]).long()[None])
+        feats = big.encode_frame(rgb[frames[0], views], masks[frames[0], views])
         pts = st_paper.grid.centres()
         t0 = time.perf_counter()
         query_field(big, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)

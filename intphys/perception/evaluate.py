@@ -27,8 +27,7 @@ def render_views(
     dev = next(model.parameters()).device
     w2c, K, bounds = w2c.to(dev), K.to(dev), bounds.to(dev)
     h, w = images.shape[1:3]
-    x = torch.from_numpy(images).permute(0, 3, 1, 2).float()[None].to(dev) / 255.0
-    feats = model.encode(x, torch.from_numpy(masks).long()[None].to(dev))
+    feats = model.encode_frame(images, masks)
     rows, cols = torch.meshgrid(torch.arange(h, device=dev), torch.arange(w, device=dev), indexing="ij")
     pixels = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
     rgb_out, lab_out = [], []

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -179,6 +180,13 @@ class PixelNeRF(nn.Module):
             fg = F.max_pool2d((masks.flatten(0, 1) > 0).to(x)[:, None], 3, stride=1, padding=1)
             f = torch.cat([f, fg], 1)
         return f.permute(0, 2, 3, 1).reshape(b, v, h, w, -1)
+
+    def encode_frame(self, rgb: np.ndarray, masks: np.ndarray) -> torch.Tensor:
+        """``encode`` of one frame's views as stored: rgb (V, H, W, 3) and masks (V, H, W)
+        uint8 -> (1, V, H, W, C) on the model's device."""
+        dev = self.background.device
+        x = torch.from_numpy(rgb).permute(0, 3, 1, 2).float()[None].to(dev) / 255.0
+        return self.encode(x, torch.from_numpy(masks).long()[None].to(dev))
 
     def query(
         self, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],

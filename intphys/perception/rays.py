@@ -122,10 +122,8 @@ def render_rays(
         with torch.no_grad():
             pts = origins[..., None, :] + t[..., None] * dirs[..., None, :]
             _, sigma, _ = model.query(feats, world_to_camera, K, image_size, pts.reshape(b, r * s, 3))
-            delta = torch.diff(t, dim=-1, append=far[..., None])
-            alpha = 1.0 - torch.exp(-sigma.reshape(b, r, s) * delta)
-            trans = torch.cumprod(torch.cat([torch.ones_like(alpha[..., :1]), 1.0 - alpha + 1e-10], -1), -1)
-            fine = pdf_samples(t, alpha * trans[..., :-1], far, fine_samples, generator)
+            _, w, _ = composite(sigma.reshape(b, r, s), t.new_zeros(b, r, s, 0), t, far)
+            fine = pdf_samples(t, w, far, fine_samples, generator)
         t = torch.sort(torch.cat([t, fine], -1), -1).values
         s = t.shape[-1]
     pts = origins[..., None, :] + t[..., None] * dirs[..., None, :]

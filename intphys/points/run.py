@@ -68,8 +68,7 @@ def extract_trajectory(
     frames, stats = [], {"queried": 0, "occupied": 0}
     iv = list(input_views)
     for f in range(len(rgb)):
-        x = torch.from_numpy(rgb[f, iv]).permute(0, 3, 1, 2).float()[None] / 255.0
-        feats = model.encode(x, torch.from_numpy(masks[f, iv]).long()[None])
+        feats = model.encode_frame(rgb[f, iv], masks[f, iv])
         pts, labels, s = extract_frame(model, feats, w2c[iv], K[iv], masks[f, iv], (w, h), st)
         frames.append((pts, labels))
         for k in stats:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import multiprocessing as mp
 import os
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -63,3 +65,22 @@ def open_input_or_exit(opener: Callable[..., Any], path: str | Path, scene: str,
                   made_by)  # fmt: skip
         raise SystemExit(2)
     return root
+
+
+@contextlib.contextmanager
+def ordered_pool(
+    workers: int, init: Callable[..., None], initargs: tuple, fn: Callable[[Any], Any], items: list
+) -> Iterator[Iterator[Any]]:
+    """``fn`` over ``items``, results in order (a store's bytes do not depend on timing):
+    in this process when ``workers`` is 1, else in spawned processes each set up by
+    ``init(*initargs)``; the pool is torn down on any exit."""
+    if workers == 1:
+        init(*initargs)
+        yield map(fn, items)
+        return
+    pool = mp.get_context("spawn").Pool(workers, init, initargs)
+    try:
+        yield pool.imap(fn, items)
+    finally:
+        pool.terminate()
+        pool.join()

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -17,7 +16,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import (  # noqa: E402
+    interrupt_on_sigterm,
+    load_or_exit,
+    open_input_or_exit,
+    ordered_pool,
+    setup_logging,
+    write_json,
+)
 from intphys.config import SCENES, Params  # noqa: E402
 from intphys.io.sim import open_sim, trajectory_ids  # noqa: E402
 from intphys.io.stores import atomic_store  # noqa: E402
@@ -124,13 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     with atomic_store(args.out, args.scene, attrs) as root:
         root.create_group("trajectories")
         bar = tqdm(total=len(ids), desc=f"points {args.scene}", unit="traj", disable=None)
-        if workers == 1:
-            _init_worker(*init)
-            results, pool = map(_extract_one, ids), None
-        else:
-            pool = mp.get_context("spawn").Pool(workers, _init_worker, init)
-            results = pool.imap(_extract_one, ids)  # ordered: the store's bytes do not depend on timing
-        try:
+        with bar, ordered_pool(workers, _init_worker, init, _extract_one, ids) as results:
             for traj_id, (tattrs, frames, stats, dist, stab, truth, lab) in zip(ids, results, strict=True):
                 write_points_trajectory(root, traj_id, {"setting": tattrs["setting"], "split": tattrs["split"]},
                                         frames)  # fmt: skip
@@ -143,11 +143,6 @@ def main(argv: list[str] | None = None) -> None:
                 if traj_id == preview_id:
                     preview = (frames, truth, lab)
                 bar.update()
-        finally:
-            bar.close()
-            if pool is not None:
-                pool.terminate()
-                pool.join()
     elapsed = time.perf_counter() - start
     plots = Path(args.plots)
     write_counts_csv(plots / "counts.csv", preview[0])

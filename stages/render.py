@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -14,7 +13,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
-from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import (  # noqa: E402
+    interrupt_on_sigterm,
+    load_or_exit,
+    open_input_or_exit,
+    ordered_pool,
+    setup_logging,
+    write_json,
+)
 from intphys.config import SCENES, Params  # noqa: E402
 from intphys.io.sim import open_sim, read_trajectory, trajectory_ids  # noqa: E402
 from intphys.io.stores import atomic_store  # noqa: E402
@@ -76,13 +82,7 @@ def main(argv: list[str] | None = None) -> None:
         write_cameras(root, w2c, K)
         root.create_group("trajectories")
         bar = tqdm(total=len(ids), desc=f"render {args.scene}", unit="traj", disable=None)
-        if workers == 1:
-            _init_worker(p, args.scene, args.sim)
-            results, pool = map(_render_one, ids), None
-        else:
-            pool = mp.get_context("spawn").Pool(workers, _init_worker, (p, args.scene, args.sim))
-            results = pool.imap(_render_one, ids)  # ordered: the store's bytes do not depend on timing
-        try:
+        with bar, ordered_pool(workers, _init_worker, (p, args.scene, args.sim), _render_one, ids) as results:
             for traj_id, (tattrs, images, c) in zip(ids, results, strict=True):
                 write_render_trajectory(root, traj_id, {"setting": tattrs["setting"], "split": tattrs["split"]}, images)
                 split = counts.setdefault(tattrs["split"], {})
@@ -93,11 +93,6 @@ def main(argv: list[str] | None = None) -> None:
                 if traj_id == preview_id:
                     preview = images
                 bar.update()
-        finally:
-            bar.close()
-            if pool is not None:
-                pool.terminate()
-                pool.join()
     plots = Path(args.plots)
     write_mosaic_gif(plots / "mosaic.gif", preview["rgb"], p.render.preview.gif_fps)
     write_mask_grid(plots / "masks.png", preview, p.render.preview.frames)

@@ -133,6 +133,52 @@ stages:
         - plots/points/${item}/points.png:
             cache: false
 
+  train_dynamics:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/train_dynamics.py --scene ${item} --params params.yaml --points data/points/${item}.zarr
+        --sim data/sim/${item}.zarr --render data/render/${item}.zarr --checkpoint models/dynamics/${item}.pt
+        --rollouts data/rollouts/${item}.zarr --metrics metrics/dynamics/${item}.json
+        --plots plots/dynamics/${item} --live dvclive/dynamics/${item}
+      deps:
+        - stages/train_dynamics.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/io
+        - intphys/dynamics
+        - intphys/metrics
+        - intphys/perception
+        - intphys/points
+        - intphys/render
+        - data/points/${item}.zarr
+        - data/sim/${item}.zarr
+        - data/render/${item}.zarr
+      params:
+        - scale
+        - seed
+        - points.min_points
+        - dynamics
+      outs:
+        - models/dynamics/${item}.pt:
+            persist: true
+        - data/rollouts/${item}.zarr
+        - plots/dynamics/${item}/chamfer_ind.csv:
+            cache: false
+        - plots/dynamics/${item}/chamfer_ood.csv:
+            cache: false
+      metrics:
+        - metrics/dynamics/${item}.json:
+            cache: false
+      plots:
+        - plots/dynamics/${item}/rollout.gif:
+            cache: false
+        - dvclive/dynamics/${item}/plots/metrics:
+            x: step
+            cache: false
+
 plots:
   - extracted points per object, FluidPour:
       x: frame
@@ -146,3 +192,27 @@ plots:
       x: frame
       y:
         plots/points/GranularPush/counts.csv: [granular]
+  - rollout Chamfer to the particles, InD, FluidPour:
+      x: step
+      y:
+        plots/dynamics/FluidPour/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+  - rollout Chamfer to the particles, OoD, FluidPour:
+      x: step
+      y:
+        plots/dynamics/FluidPour/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]
+  - rollout Chamfer to the particles, InD, FluidCubeShake:
+      x: step
+      y:
+        plots/dynamics/FluidCubeShake/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+  - rollout Chamfer to the particles, OoD, FluidCubeShake:
+      x: step
+      y:
+        plots/dynamics/FluidCubeShake/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]
+  - rollout Chamfer to the particles, InD, GranularPush:
+      x: step
+      y:
+        plots/dynamics/GranularPush/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+  - rollout Chamfer to the particles, OoD, GranularPush:
+      x: step
+      y:
+        plots/dynamics/GranularPush/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]

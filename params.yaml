@@ -216,3 +216,36 @@ points:
   preview:
     trajectory: 0
     frames: 4
+
+dynamics:
+  device: auto                      # auto | cpu | cuda; resolved once at the start
+  threads: 2
+  supervision: points               # points: the paper's (extracted points, Chamfer) | particles: DPI-Net's upper bound
+  history: 3                        # n_s past displacements of the shapes' points
+  hidden: 150                       # encoders, propagators, predictor (paper: 150)
+  propagation_steps: 3              # L of Algorithm 1 (3 followed the shaken container better than 2, README)
+  rollout_steps: 2                  # training rollouts, each prediction fed back (paper: 2)
+  radius:                           # neighbour radius delta, for 20-30 neighbours (paper: 0.2, 0.15, 0.15)
+    FluidPour: {tiny: 0.4, default: 0.2, paper: 0.2}
+    FluidCubeShake: {tiny: 0.35, default: 0.22, paper: 0.15}
+    GranularPush: {tiny: 0.35, default: 0.22, paper: 0.15}
+  spacing_d_min:                    # spacing loss threshold (paper: 0.08 at its point density)
+    FluidPour: {tiny: 0.1, default: 0.08, paper: 0.08}
+    FluidCubeShake: {tiny: 0.1, default: 0.08, paper: 0.08}
+    GranularPush: {tiny: 0.1, default: 0.08, paper: 0.08}
+  spacing_weight: 10.0              # sigma (paper: 10)
+  lr_factor: 0.2                    # reduce by 80% ...
+  lr_patience: 3                    # ... after 3 validation checks without improvement
+  sizes:
+    tiny: {epochs: {FluidPour: 2, FluidCubeShake: 2, GranularPush: 2}, batch_size: 2, learning_rate: 1.0e-3,
+           window_stride: 1, val_every: 10, checkpoint_every: 10,
+           val_trajectories_per_setting: 0}   # tiny: one training trajectory per setting
+    default: {epochs: {FluidPour: 4, FluidCubeShake: 4, GranularPush: 5}, batch_size: 4, learning_rate: 5.0e-4,
+              window_stride: 1, val_every: 50, checkpoint_every: 50,
+              val_trajectories_per_setting: 1}
+    paper: {epochs: {FluidPour: 20, FluidCubeShake: 30, GranularPush: 40}, batch_size: 4, learning_rate: 1.0e-4,
+            window_stride: 1, val_every: 2000, checkpoint_every: 2000,
+            val_trajectories_per_setting: 5}
+  preview:
+    trajectory: 0
+    gif_fps: 10.0

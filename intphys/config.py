@@ -605,6 +605,93 @@ class PointsParams:
 
 
 @dataclass(frozen=True)
+class DynamicsSizeParams:
+    """Training budget of the dynamics module at one scale."""
+
+    epochs: dict[SceneName, int]
+    """Passes over the training windows (paper: 20, 30, 40)."""
+    batch_size: int
+    """Graphs (windows) per step (paper: 4)."""
+    learning_rate: float
+    """Adam's (paper: 1e-4)."""
+    window_stride: int
+    """A training window starts at every this-many-th frame of a trajectory."""
+    val_every: int
+    """Steps between validation checks (and learning-rate decisions)."""
+    checkpoint_every: int
+    val_trajectories_per_setting: int
+    """Training trajectories of each setting held out for validation; 0 (when a setting
+    has too few) validates on a fixed subset of the training windows."""
+
+    def _validate(self, key: str) -> None:
+        for name in ("batch_size", "learning_rate", "window_stride", "val_every", "checkpoint_every"):
+            _positive(getattr(self, name), f"{key}.{name}")
+        if self.val_trajectories_per_setting < 0:
+            got = self.val_trajectories_per_setting
+            raise ConfigError(f"{key}.val_trajectories_per_setting: expected an integer >= 0, got {got}")
+        _require(self.epochs, SCENES, f"{key}.epochs")
+        for scene, n in self.epochs.items():
+            _positive(n, f"{key}.epochs.{scene}")
+
+
+@dataclass(frozen=True)
+class DynamicsPreviewParams:
+    trajectory: int
+    """Index (store order) among the test trajectories of the one drawn in the GIF."""
+    gif_fps: float
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """The graph dynamics module (the paper's section 3.2 and Algorithm 1)."""
+
+    device: Literal["cpu", "cuda", "auto"]
+    threads: int
+    supervision: Literal["points", "particles"]
+    """points: the paper's setting, extracted points without correspondence, Chamfer loss;
+    particles: the simulator's particles (subsampled by FPS to the extracted counts), with
+    correspondence, velocity history and an MSE loss (DPI-Net), an upper bound."""
+    history: int
+    """n_s: past displacements the shapes' points carry (the extracted points carry zeros)."""
+    hidden: int
+    """Width of encoders, propagators and predictor (paper: 150)."""
+    propagation_steps: int
+    """L of Algorithm 1."""
+    rollout_steps: int
+    """Steps of a training rollout, each prediction fed back in (paper: 2)."""
+    radius: dict[SceneName, dict[ScaleName, float]]
+    """Neighbour radius delta (paper: 0.2, 0.15, 0.15, for 20-30 neighbours)."""
+    spacing_d_min: dict[SceneName, dict[ScaleName, float]]
+    """d_min of the spacing loss (paper: 0.08)."""
+    spacing_weight: float
+    """sigma of the spacing loss (paper: 10); 0 turns it off (the ablation)."""
+    lr_factor: float
+    lr_patience: int
+    sizes: dict[ScaleName, DynamicsSizeParams]
+    preview: DynamicsPreviewParams
+
+    def _validate(self, key: str) -> None:
+        for name in ("threads", "history", "hidden", "propagation_steps", "rollout_steps", "lr_patience"):
+            _positive(getattr(self, name), f"{key}.{name}")
+        if self.spacing_weight < 0:
+            raise ConfigError(f"{key}.spacing_weight: expected a number >= 0, got {self.spacing_weight}")
+        if not 0 < self.lr_factor < 1:
+            raise ConfigError(f"{key}.lr_factor: expected a number in (0, 1), got {self.lr_factor}")
+        _positive(self.preview.gif_fps, f"{key}.preview.gif_fps")
+        if self.preview.trajectory < 0:
+            raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
+        scales = typing.get_args(ScaleName)
+        _require(self.sizes, scales, f"{key}.sizes")
+        for name in ("radius", "spacing_d_min"):
+            table = getattr(self, name)
+            _require(table, SCENES, f"{key}.{name}")
+            for scene in SCENES:
+                _require(table[scene], scales, f"{key}.{name}.{scene}")
+                for scale in scales:
+                    _positive(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole params file; stages read ``scale_params`` and their own section."""
 
@@ -618,6 +705,7 @@ class Params:
     render: RenderParams
     perception: PerceptionParams
     points: PointsParams
+    dynamics: DynamicsParams
     source: str = field(default="params.yaml", compare=False)
 
     @property

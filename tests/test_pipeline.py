@@ -13,7 +13,8 @@ from intphys.io.stores import open_store
 
 from .conftest import REPO, dvc
 
-STAGES = ["simulate", "render", "train_perception", "extract_points"]  # the stages that exist so far, in pipeline order
+# the stages that exist so far, in pipeline order
+STAGES = ["simulate", "render", "train_perception", "extract_points", "train_dynamics"]
 
 
 def intphys_imports(path: Path, seen: set[Path] | None = None) -> set[Path]:
@@ -65,6 +66,7 @@ def test_tiny_pipeline_reproduces_every_stage(tiny_repo):
         assert (tiny_repo / "plots" / "perception" / scene / "reconstruction.png").stat().st_size > 0
         assert (tiny_repo / "dvclive" / "perception" / scene / "plots" / "metrics" / "train" / "loss.tsv").exists()
         check_points_contract(tiny_repo, scene)
+        check_dynamics_outputs(tiny_repo, scene)
     lock = YAML(typ="safe").load((tiny_repo / "dvc.lock").read_text())
     assert {f"{stage}@{s}" for stage in STAGES for s in SCENES} <= set(lock["stages"])
 
@@ -100,6 +102,39 @@ def check_points_contract(repo: Path, scene: str) -> None:
     assert (repo / "plots" / "points" / scene / "points.png").stat().st_size > 0
     header = (repo / "plots" / "points" / scene / "counts.csv").read_text().splitlines()[0]
     assert header == "frame,fluid,granular,cube0,cube1,cube2"
+
+
+def check_dynamics_outputs(repo: Path, scene: str) -> None:
+    import math
+
+    import numpy as np
+
+    from intphys.points.store import read_points
+
+    m = json.loads((repo / "metrics" / "dynamics" / f"{scene}.json").read_text())
+    # FluidCubeShake's tiny extraction always finds points; the others may find none to train on
+    assert m["train"]["steps"] > 0 if scene == "FluidCubeShake" or m["train"]["windows"] else m["train"]["steps"] == 0
+    for split in ("ind", "ood"):
+        for pred in ("model", "static", "follow_shape"):
+            v = m[split][pred]["truth"]["chamfer_mean"]
+            assert v is None or (math.isfinite(v) and v >= 0)
+        rows = (repo / "plots" / "dynamics" / scene / f"chamfer_{split}.csv").read_text().splitlines()
+        assert rows[0].split(",")[0] == "step" and "model_truth" in rows[0] and len(rows) > 1
+    rollouts = open_store(repo / "data" / "rollouts" / f"{scene}.zarr", scene)
+    points = open_store(repo / "data" / "points" / f"{scene}.zarr", scene)
+    for tid in rollouts["trajectories"].group_keys():
+        pred, extracted = read_points(rollouts, tid), read_points(points, tid)
+        assert len(pred) == len(extracted)
+        start = rollouts[f"trajectories/{tid}"].attrs["start"]
+        if start is None:
+            assert all(len(p) == 0 for p, _ in pred)
+            continue
+        assert all(len(p) == 0 for p, _ in pred[:start])
+        n = len(extracted[start][0])
+        assert all(len(p) == n and np.isfinite(p).all() for p, _ in pred[start:])  # open loop: the same points
+        np.testing.assert_array_equal(pred[start][0], extracted[start][0])
+    assert (repo / "plots" / "dynamics" / scene / "rollout.gif").stat().st_size > 0
+    assert (repo / "models" / "dynamics" / f"{scene}.pt").stat().st_size > 0
 
 
 def test_second_repro_reruns_nothing(tiny_repo):

@@ -1,0 +1,79 @@
+"""Dynamics speed: one rollout step (graph building with a KD-tree, then the network,
+rigid constraint included) for graphs of 300 and 700 object nodes with about 25
+neighbours each, at the default model size (150 hidden, L from params), no autograd.
+
+    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from intphys.config import load_params  # noqa: E402
+from intphys.dynamics.graph import build_graph  # noqa: E402
+from intphys.dynamics.model import DynamicsNet  # noqa: E402
+from intphys.labels import CUBE0, FLUID  # noqa: E402
+
+
+def scene(nodes: int, neighbours: float, radius: float, history: int, rng: np.random.Generator):
+    """Object points uniform in a box sized for ``neighbours`` within ``radius`` (one
+    cube of 27 points among fluid), on a floor of shape points."""
+    side = (nodes * 4.0 / 3.0 * np.pi * radius**3 / neighbours) ** (1 / 3)
+    pts = rng.uniform(0, side, (nodes, 3)).astype(np.float32)
+    labels = np.full(nodes, FLUID, np.uint8)
+    labels[:27] = CUBE0
+    g = np.arange(0, side, 0.08)
+    floor = np.stack(np.meshgrid(g, g, [-0.02], indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    hist = rng.normal(scale=0.01, size=(len(floor), history, 3)).astype(np.float32)
+    nxt = rng.normal(scale=0.01, size=(len(floor), 3)).astype(np.float32)
+    return pts, labels, floor, hist, nxt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=30)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    p = load_params(ROOT / "params.yaml")
+    d = p.dynamics
+    torch.manual_seed(0)
+    radius = 0.15
+    model = DynamicsNet(d.history, d.hidden, d.propagation_steps, 0.03, radius).eval()
+    rng = np.random.default_rng(0)
+    print(f"hidden {d.hidden}, L = {d.propagation_steps}, history {d.history}, {args.threads} threads")
+    print("nodes | edges (object + shape) | neighbours | graph ms | network ms | step ms | target")
+    for nodes, target in ((300, 20.0), (700, 50.0)):
+        pts, labels, floor, hist, nxt = scene(nodes, 25.0, radius, d.history, rng)
+        x = torch.as_tensor(pts)
+        zeros = torch.zeros(nodes, d.history, 3)
+        graph_t, net_t, step_t = [], [], []
+        with torch.no_grad():
+            for r in range(args.repeats + 3):
+                t0 = time.perf_counter()
+                g = build_graph(x, labels, zeros, floor, hist, nxt, radius)
+                t1 = time.perf_counter()
+                model(g)
+                t2 = time.perf_counter()
+                if r >= 3:  # warm-up
+                    graph_t.append(t1 - t0)
+                    net_t.append(t2 - t1)
+                    step_t.append(t2 - t0)
+        obj = int((g.senders < nodes).sum())  # object-object edges (shapes only send)
+        nb = obj / nodes
+        print(f"{nodes} | {len(g.receivers)} | {nb:.1f} | {1e3 * statistics.median(graph_t):.1f} | "
+              f"{1e3 * statistics.median(net_t):.1f} | {1e3 * statistics.median(step_t):.1f} | <= {target:.0f} ms")
+
+
+if __name__ == "__main__":
+    main()

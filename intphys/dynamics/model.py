@@ -1,0 +1,204 @@
+"""The point-based dynamics predictor (the paper's Algorithm 1, after DPI-Net).
+
+Encoders Q_e, Q_v (3 layers, ReLU), L propagation steps P_e, P_v (1 layer, ReLU), a
+state predictor f_s, and a rigid constraint that turns each cube's predicted motion into
+one exact rotation and translation. Only relative positions (sender to receiver) and
+displacements enter, so the model is translation invariant; messages are summed per
+receiver, so it is permutation equivariant.
+
+Each layer that sees both ends of an edge is split into a receiver part, a sender part
+and an edge part: the node parts are computed once per node and gathered, which removes
+most of the per-edge work (an edge costs one gather-add instead of a matrix product of
+its concatenated inputs).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from intphys.dynamics.graph import CLASSES, EDGE_TYPES, SHAPE_CLASS, Graph
+
+
+class Normaliser(nn.Module):
+    """Displacements per frame and edge offsets to the network's unit, and back: a
+    displacement is divided by ``displacement_scale`` (the RMS frame displacement of the
+    moving shape points in the training data), an offset by the neighbour radius."""
+
+    def __init__(self, displacement_scale: float, radius: float) -> None:
+        super().__init__()
+        self.register_buffer("displacement_scale", torch.tensor(float(displacement_scale)))
+        self.register_buffer("radius", torch.tensor(float(radius)))
+
+    def displacement(self, d: torch.Tensor) -> torch.Tensor:
+        return d / self.displacement_scale
+
+    def displacement_inverse(self, u: torch.Tensor) -> torch.Tensor:
+        return u * self.displacement_scale
+
+    def offset(self, d: torch.Tensor) -> torch.Tensor:
+        return d / self.radius
+
+    def offset_inverse(self, u: torch.Tensor) -> torch.Tensor:
+        return u * self.radius
+
+
+def mlp(sizes: list[int], last_relu: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_relu:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SplitLinear(nn.Module):
+    """Linear([a_r, a_s, e]) for an edge (r, s) as A a_r + B a_s + C e, with the node
+    products computed once per node."""
+
+    def __init__(self, node_in: int, edge_in: int, out: int) -> None:
+        super().__init__()
+        self.receiver = nn.Linear(node_in, out)
+        self.sender = nn.Linear(node_in, out, bias=False)
+        self.edge = nn.Linear(edge_in, out, bias=False) if edge_in else None
+
+    def forward(self, nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor,
+                edges: torch.Tensor | None) -> torch.Tensor:  # fmt: skip
+        # index_select: its backward (index_add_) is deterministic on the CPU, plain indexing's is not
+        out = self.receiver(nodes).index_select(0, rec) + self.sender(nodes).index_select(0, snd)
+        if self.edge is not None and edges is not None:
+            out = out + self.edge(edges)
+        return out
+
+
+def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
+    """Sum of the messages (E, C) per receiving node -> (nodes, C)."""
+    out = messages.new_zeros(nodes, messages.shape[1])
+    return out.index_add_(0, receivers, messages)
+
+
+def aggregate_naive(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
+    rows = [messages[receivers == i].sum(0) if (receivers == i).any() else messages.new_zeros(messages.shape[1])
+            for i in range(nodes)]  # fmt: skip
+    return torch.stack(rows)
+
+
+class DynamicsNet(nn.Module):
+    """Predicts the next positions of a graph's object nodes."""
+
+    def __init__(self, history: int, hidden: int, steps: int, displacement_scale: float, radius: float) -> None:
+        super().__init__()
+        self.history, self.hidden, self.steps = history, hidden, steps
+        self.norm = Normaliser(displacement_scale, radius)
+        node_in = 3 * history + 3 + CLASSES
+        edge_in = 4 + EDGE_TYPES + 1
+        # Q_e(v_i, v_j, a_ij): 3 layers, the first split per end
+        self.edge_in = SplitLinear(node_in, edge_in, hidden)
+        self.edge_rest = mlp([hidden, hidden, hidden], last_relu=True)
+        # Q_v(v_i, sum_k g_ik): 3 layers
+        self.node_in = nn.Linear(node_in + hidden, hidden)
+        self.node_rest = mlp([hidden, hidden, hidden], last_relu=True)
+        # P_e(g^{l-1}, h_i, h_j) and P_v(h^{l-1}, sum_k g^l_ik): 1 layer each, shared over l
+        self.prop_edge = SplitLinear(hidden, 0, hidden)
+        self.prop_edge_self = nn.Linear(hidden, hidden, bias=False)
+        self.prop_node = nn.Linear(2 * hidden, hidden)
+        # f_s; its last layer starts at zero, so an untrained model is "nothing moves"
+        # rather than a random flow that the first rollouts would have to unlearn
+        self.predictor = mlp([hidden, hidden, hidden, 3], last_relu=False)
+        nn.init.zeros_(self.predictor[-1].weight)
+        nn.init.zeros_(self.predictor[-1].bias)
+
+    def node_features(self, g: Graph) -> torch.Tensor:
+        hist = self.norm.displacement(g.history).reshape(g.nodes, -1)
+        nxt = self.norm.displacement(g.next_disp)
+        onehot = nn.functional.one_hot(g.cls, CLASSES).to(g.pos.dtype)
+        return torch.cat([hist, nxt, onehot], 1)
+
+    def edge_features(self, g: Graph) -> torch.Tensor:
+        rel = self.norm.offset(g.pos.index_select(0, g.receivers) - g.pos.index_select(0, g.senders))
+        dist = rel.norm(dim=1, keepdim=True)
+        etype = nn.functional.one_hot(g.cls[g.receivers] * CLASSES + g.cls[g.senders], EDGE_TYPES).to(rel.dtype)
+        ri, si = g.instance[g.receivers], g.instance[g.senders]
+        same = ((ri >= 0) & (ri == si)).to(rel.dtype)[:, None]
+        return torch.cat([rel, dist, etype, same], 1)
+
+    def forward(self, g: Graph) -> torch.Tensor:
+        """(N, 3) predicted displacement of every node to t+1; shapes get their known
+        one, rigid bodies an exact rigid motion."""
+        v, e = self.node_features(g), self.edge_features(g)
+        rec, snd, n = g.receivers, g.senders, g.nodes
+        g_e = self.edge_rest(torch.relu(self.edge_in(v, rec, snd, e)))
+        h = self.node_rest(torch.relu(self.node_in(torch.cat([v, aggregate(g_e, rec, n)], 1))))
+        g_l = g_e
+        for _ in range(self.steps):
+            g_l = torch.relu(self.prop_edge(h, rec, snd, None) + self.prop_edge_self(g_l))
+            h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
+        disp = self.norm.displacement_inverse(self.predictor(h))
+        shape = (g.cls == SHAPE_CLASS)[:, None]
+        disp = torch.where(shape, g.next_disp, disp)
+        return rigid_project(g.pos, disp, g.instance)
+
+
+# --- the rigid constraint -------------------------------------------------------------
+class _TopEigenvector(torch.autograd.Function):
+    """The eigenvector of a symmetric matrix's largest eigenvalue. torch's eigh backward
+    divides by every eigenvalue gap, and Horn's matrix of a cube's points has three equal
+    small eigenvalues; the top eigenvector's gradient needs only the gaps to the top one:
+    dv = -(N - lambda I)^+ dN v."""
+
+    @staticmethod
+    def forward(ctx, n: torch.Tensor) -> torch.Tensor:
+        vals, vecs = torch.linalg.eigh(n)
+        ctx.save_for_backward(vals, vecs)
+        return vecs[:, -1]
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> torch.Tensor:
+        vals, vecs = ctx.saved_tensors
+        gaps = (vals[:-1] - vals[-1]).clamp(max=-1e-12)
+        others = vecs[:, :-1]
+        w = others @ ((others.T @ g) / gaps)
+        grad = -torch.outer(w, vecs[:, -1])
+        return 0.5 * (grad + grad.T)
+
+
+def rigid_fit(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation R (3, 3) and translation t (3,) minimising sum |R src + t - dst|^2 (Horn's
+    quaternion method). Differentiable, and stable where an SVD is not: a cube's points
+    have a nearly isotropic spread, whose repeated singular values make the SVD's
+    gradient infinite, while the largest eigenvalue of Horn's matrix stays apart
+    from the others."""
+    cs, cd = src.mean(0), dst.mean(0)
+    m = (src - cs).T @ (dst - cd)  # (3, 3) cross-covariance
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = m.reshape(-1)
+    n = torch.stack([
+        torch.stack([sxx + syy + szz, syz - szy, szx - sxz, sxy - syx]),
+        torch.stack([syz - szy, sxx - syy - szz, sxy + syx, szx + sxz]),
+        torch.stack([szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy]),
+        torch.stack([sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz]),
+    ])  # fmt: skip
+    w, x, y, z = _TopEigenvector.apply(n)
+    r = torch.stack([
+        torch.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        torch.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)]),
+        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]),
+    ])  # fmt: skip
+    return r, cd - r @ cs
+
+
+def rigid_project(pos: torch.Tensor, disp: torch.Tensor, instance: torch.Tensor) -> torch.Tensor:
+    """Displacements with each rigid body's replaced by the rigid motion that best fits
+    them (a body of fewer than 3 points moves by its mean displacement)."""
+    out = disp
+    for k in torch.unique(instance[instance >= 0]).tolist():
+        idx = torch.nonzero(instance == k).squeeze(1)
+        src, dst = pos[idx], pos[idx] + disp[idx]
+        if not torch.isfinite(dst).all():
+            moved = dst  # left for the training's NaN guard to name; eigh would raise
+        elif len(idx) < 3:
+            moved = src + disp[idx].mean(0)
+        else:
+            r, t = rigid_fit(src, dst)
+            moved = src @ r.T + t
+        out = out.index_copy(0, idx, moved - src)
+    return out

@@ -1,0 +1,306 @@
+"""Training the dynamics module on two-step rollouts, without point correspondence.
+
+A window is (trajectory, t): the model steps from frame t's extracted points (zero
+history) ``rollout_steps`` times, each prediction fed back in, with the shapes at their
+known states; each step's loss is the Chamfer distance per object between the predicted
+points and that frame's extracted points, plus sigma times the spacing loss, and the
+steps' losses are summed (the paper's L_dy). With ``supervision: particles`` the points
+are tracked simulator particles with their own history and the loss is their MSE (DPI-Net).
+
+The loop, checkpoint, resume and NaN guard follow train_perception's: one atomic file
+with config, step, model, optimiser, scheduler and RNG states; the window order of an
+epoch is drawn from (seed, epoch), so a resumed run visits the same windows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from intphys.config import Params
+from intphys.dynamics.data import Episode
+from intphys.dynamics.graph import batch_graphs, build_graph
+from intphys.dynamics.model import DynamicsNet
+from intphys.metrics.pointsets import chamfer, spacing_loss
+from intphys.perception.train import (
+    TrainingError,
+    _plain,
+    config_diff,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+
+log = logging.getLogger("intphys.dynamics")
+
+RESUMABLE = ("epochs", "checkpoint_every")
+"""Size params a checkpoint may resume under other values of: more epochs continue a run."""
+
+
+@dataclass(frozen=True)
+class StepSettings:
+    history: int
+    radius: float
+    d_min: float
+    spacing_weight: float
+    rollout_steps: int
+    supervision: str
+
+
+def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
+    d = p.dynamics
+    return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
+                        d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
+                        d.supervision)  # fmt: skip
+
+
+def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
+    """Everything that decides the trained weights (device and threads only change speed)."""
+    d = dataclasses.asdict(p.dynamics)
+    for k in ("device", "threads", "sizes", "preview"):
+        d.pop(k)
+    d["radius"] = d["radius"][scene][p.scale]
+    d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
+    if spacing_weight is not None:
+        d["spacing_weight"] = spacing_weight
+    size = dataclasses.asdict(p.dynamics.sizes[p.scale])
+    for k in RESUMABLE:
+        size.pop(k)
+    return {"scene": scene, "seed": p.seed, "scale": p.scale, "dynamics": _plain(d), "size": _plain(size)}
+
+
+def displacement_scale(episodes: list[Episode]) -> float:
+    """RMS frame displacement of the shape points that move (the network's unit of
+    displacement); 1/100 of the radius-free unit 1 when nothing moves."""
+    sq, n = 0.0, 0
+    for ep in episodes:
+        d = np.linalg.norm(np.diff(ep.shapes, axis=0), axis=-1)
+        moving = d[d > 1e-6]
+        sq += float((moving**2).sum())
+        n += len(moving)
+    return math.sqrt(sq / n) if n else 0.01
+
+
+def build_model(p: Params, scale_value: float, scene: str) -> DynamicsNet:
+    d = p.dynamics
+    return DynamicsNet(d.history, d.hidden, d.propagation_steps, scale_value, d.radius[scene][p.scale])
+
+
+# --- one model step over a batch of states -------------------------------------------
+@dataclass
+class PointState:
+    """Object points of one window at its current frame."""
+
+    pos: torch.Tensor  # (P, 3)
+    labels: np.ndarray  # (P,)
+    history: torch.Tensor  # (P, H, 3)
+
+
+def initial_state(ep: Episode, t: int, history: int, device: str = "cpu") -> PointState:
+    pts, labels = ep.frames[t]
+    return PointState(torch.as_tensor(pts, dtype=torch.float32, device=device), labels,
+                      torch.as_tensor(ep.point_history(t, history), device=device))  # fmt: skip
+
+
+def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Episode], times: list[int],
+               st: StepSettings) -> list[PointState]:  # fmt: skip
+    """Each state moved one frame, from time t to t + 1, in one batched graph."""
+    graphs = []
+    for s, ep, t in zip(states, episodes, times, strict=True):
+        spos, shist, snext = ep.shape_state(t, st.history)
+        graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius))
+    batch, slices = batch_graphs(graphs)
+    disp = model(batch)
+    out = []
+    for s, sl in zip(states, slices, strict=True):
+        d = disp[sl]
+        if st.supervision == "particles":  # tracked: the new displacement enters the history
+            hist = torch.cat([d[:, None], s.history[:, :-1]], 1)
+        else:
+            hist = s.history
+        out.append(PointState(s.pos + d, s.labels, hist))
+    return out
+
+
+def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[str, torch.Tensor]:
+    """The loss of a prediction of frame t: Chamfer per object against its extracted
+    points (objects missing from either side are skipped) plus the spacing loss; or the
+    MSE against the tracked particles."""
+    zero = pred.pos.sum() * 0.0
+    if st.supervision == "particles":
+        target = torch.as_tensor(ep.frames[t][0], device=pred.pos.device)
+        return {"chamfer": ((pred.pos - target) ** 2).sum(1).mean(), "spacing": zero}
+    pts, labels = ep.frames[t]
+    target = torch.as_tensor(pts, device=pred.pos.device)
+    c, s = zero, zero
+    for lab in np.unique(pred.labels):
+        mine = torch.as_tensor(pred.labels == lab, device=pred.pos.device)
+        theirs = torch.as_tensor(labels == lab, device=pred.pos.device)
+        if theirs.any():
+            c = c + chamfer(pred.pos[mine], target[theirs])
+        s = s + spacing_loss(pred.pos[mine], st.d_min)
+    return {"chamfer": c, "spacing": s}
+
+
+def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tuple[int, int]],
+                 st: StepSettings, device: str = "cpu") -> dict[str, torch.Tensor]:  # fmt: skip
+    """L_dy summed over the rollout steps, averaged over windows (trajectory index, t)."""
+    eps = [episodes[i] for i, _ in windows]
+    times = [t for _, t in windows]
+    states = [initial_state(ep, t, st.history, device) for ep, t in zip(eps, times, strict=True)]
+    total = {"chamfer": torch.zeros((), device=device), "spacing": torch.zeros((), device=device)}
+    for k in range(st.rollout_steps):
+        states = model_step(model, states, eps, [t + k for t in times], st)
+        if not all(torch.isfinite(s.pos).all() for s in states):  # no graph can be built on NaN
+            nan = torch.full((), math.nan, device=device)
+            return {"chamfer": nan, "spacing": nan, "total": nan}
+        for s, ep, t in zip(states, eps, times, strict=True):
+            for name, v in frame_loss(s, ep, t + k + 1, st).items():
+                total[name] = total[name] + v / len(windows)
+    total["total"] = total["chamfer"] + st.spacing_weight * total["spacing"]
+    return total
+
+
+def training_windows(episodes: list[Episode], rollout_steps: int, stride: int) -> list[tuple[int, int]]:
+    """(episode index, t) of every window with object points at t."""
+    return [(i, t) for i, ep in enumerate(episodes) for t in range(0, ep.length - rollout_steps, stride)
+            if len(ep.frames[t][0]) > 0]  # fmt: skip
+
+
+# --- the trainer ----------------------------------------------------------------------
+@dataclass
+class Trainer:
+    params: Params
+    scene: str
+    train: list[Episode]
+    val: list[Episode]
+    checkpoint: Path
+    spacing_weight: float | None = None
+    on_log: Callable[[int, dict[str, float]], None] | None = None
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        p = self.params
+        self.size = p.dynamics.sizes[p.scale]
+        self.st = step_settings(p, self.scene, self.spacing_weight)
+        self.config = training_config(p, self.scene, self.spacing_weight)
+        torch.manual_seed(p.seed)
+        random.seed(p.seed)
+        self.model = build_model(p, displacement_scale(self.train), self.scene).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate)
+        # torch counts "bad" checks beyond the patience; the paper reduces on the 3rd
+        self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            self.optimizer, mode="min", factor=p.dynamics.lr_factor, patience=p.dynamics.lr_patience - 1
+        )
+        self.rng = np.random.default_rng(np.random.SeedSequence([p.seed, 5151]))
+        self.gen = torch.Generator().manual_seed(p.seed)
+        self.windows = training_windows(self.train, self.st.rollout_steps, self.size.window_stride)
+        if not self.windows:  # the model stays untrained ("nothing moves"); the stage says so loudly
+            log.warning("%s: no training window has extracted points; nothing to train on", self.scene)
+        val = training_windows(self.val, self.st.rollout_steps, self.size.window_stride)
+        self.val_windows = [val[i] for i in np.linspace(0, len(val) - 1, min(32, len(val))).round().astype(int)] \
+            if val else []  # fmt: skip
+        self.steps_per_epoch = max(1, math.ceil(len(self.windows) / self.size.batch_size))
+        self.total_steps = self.steps_per_epoch * self.size.epochs[self.scene] if self.windows else 0
+        self.step = 0
+        self.best_val = math.inf
+
+    def state(self) -> dict:
+        return {"config": self.config, "step": self.step, "best_val": self.best_val,
+                "displacement_scale": float(self.model.norm.displacement_scale), "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "rng": rng_state(self.rng, self.gen)}  # fmt: skip
+
+    def resume(self) -> bool:
+        if not self.checkpoint.exists():
+            return False
+        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
+        diff = config_diff(state["config"], self.config)
+        if diff:
+            raise TrainingError(f"{self.checkpoint}: made with other values of {', '.join(diff)}; "
+                                "delete it to train from scratch with the new params")  # fmt: skip
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        set_rng_state(state["rng"], self.rng, self.gen)
+        self.step, self.best_val = state["step"], state["best_val"]
+        log.info("%s: resumed from %s at step %d", self.scene, self.checkpoint, self.step)
+        return True
+
+    def epoch_order(self, epoch: int) -> np.ndarray:
+        """The window order of an epoch, from (seed, epoch) alone."""
+        return np.random.default_rng(np.random.SeedSequence([self.params.seed, 6262, epoch])).permutation(
+            len(self.windows))
+
+    def validate(self) -> float:
+        if not self.val_windows:
+            return math.nan
+        self.model.eval()
+        with torch.no_grad():
+            total = 0.0
+            for i in range(0, len(self.val_windows), self.size.batch_size):
+                chunk = self.val_windows[i:i + self.size.batch_size]
+                total += float(windows_loss(self.model, self.val, chunk, self.st, self.device)["chamfer"]) * len(chunk)
+        self.model.train()
+        return total / len(self.val_windows)
+
+    def train_step(self) -> dict[str, float]:
+        epoch, pos = divmod(self.step, self.steps_per_epoch)
+        order = self.epoch_order(epoch)
+        b = self.size.batch_size
+        batch = [self.windows[i] for i in order[pos * b:(pos + 1) * b]]
+        losses = windows_loss(self.model, self.train, batch, self.st, self.device)
+        for name, value in losses.items():
+            if not torch.isfinite(value):
+                raise TrainingError(f"step {self.step + 1}: the {name} loss is {value.item()}; "
+                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        for name, prm in self.model.named_parameters():
+            if prm.grad is not None and not torch.isfinite(prm.grad).all():
+                raise TrainingError(f"step {self.step + 1}: non-finite gradient of {name} "
+                                    f"(loss {float(losses['total']):.4g}); the last good checkpoint is "
+                                    f"{self.checkpoint}")  # fmt: skip
+        self.optimizer.step()
+        self.step += 1
+        return {k: v.item() for k, v in losses.items()}
+
+    def run(self, progress: Callable[[int], None] | None = None) -> None:
+        self.model.train()
+        while self.step < self.total_steps:
+            losses = self.train_step()
+            row = {"train/loss": losses["total"], "train/chamfer": losses["chamfer"],
+                   "train/spacing": losses["spacing"]}  # fmt: skip
+            if self.step % self.size.val_every == 0 or self.step == self.total_steps:
+                val = self.validate()
+                if math.isfinite(val):
+                    self.scheduler.step(val)
+                    self.best_val = min(self.best_val, val)
+                    row["val/chamfer"] = val
+                row["lr"] = self.optimizer.param_groups[0]["lr"]
+            if self.on_log is not None:
+                self.on_log(self.step, row)
+            if self.step % self.size.checkpoint_every == 0 or self.step == self.total_steps:
+                save_checkpoint(self.checkpoint, self.state())
+            if progress is not None:
+                progress(self.step)
+
+
+def load_dynamics(path: str | Path, p: Params, scene: str, spacing_weight: float | None = None) -> DynamicsNet:
+    """The trained model of a checkpoint, refused when trained under other params."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    diff = config_diff(state["config"], training_config(p, scene, spacing_weight))
+    if diff:
+        raise TrainingError(f"{path}: trained with other values of {', '.join(diff)}; rerun train_dynamics")
+    model = build_model(p, state["displacement_scale"], scene)
+    model.load_state_dict(state["model"])
+    return model.eval()

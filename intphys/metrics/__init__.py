@@ -1,0 +1,1 @@
+"""Metrics and losses on point sets and images shared by the training stages."""

@@ -1,0 +1,299 @@
+"""The dynamics module: graph building, the network's symmetries, the rigid constraint,
+the losses against naive references, training (overfit, resume, NaN guard) and rollouts."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from intphys.dynamics.data import Episode, displacement_history, tracked_particles
+from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
+from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
+from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
+from intphys.dynamics.train import StepSettings, Trainer, TrainingError, windows_loss
+from intphys.labels import CUBE0, FLUID
+from intphys.metrics.pointsets import chamfer, chamfer_naive, chamfer_np, spacing_loss, spacing_loss_naive
+
+ST = StepSettings(history=2, radius=0.35, d_min=0.08, spacing_weight=10.0, rollout_steps=2, supervision="points")
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def toy_episode(frames: int = 8, seed: int = 0, cube: bool = True, resample: bool = True) -> Episode:
+    """A box of shape points sliding along x, carrying a block of fluid points (and a
+    cube) with it; with ``resample`` the fluid points are drawn anew every frame (no
+    correspondence), else the same block rides along."""
+    rng = np.random.default_rng(seed)
+    g = np.linspace(-0.5, 0.5, 6)
+    floor = np.stack(np.meshgrid(g, g, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    wall = np.stack(np.meshgrid([-0.6, 0.6], g, np.linspace(0, 0.5, 4), indexing="ij"), -1).reshape(-1, 3)
+    box = np.concatenate([floor, wall]).astype(np.float32)
+    shift = np.cumsum(np.r_[0.0, rng.uniform(0.0, 0.06, frames - 1)])
+    shapes = np.stack([box + [s, 0, 0] for s in shift]).astype(np.float32)
+    out = []
+    block = rng.uniform([-0.45, -0.45, 0.05], [0.0, 0.45, 0.3], (40, 3))
+    for f in range(frames):
+        if resample:
+            block = rng.uniform([-0.45, -0.45, 0.05], [0.0, 0.45, 0.3], (40, 3))
+        fluid = block + [shift[f], 0, 0]
+        pts, labels = [fluid], [np.full(40, FLUID)]
+        if cube:
+            c = np.stack(np.meshgrid(*[np.linspace(0.1, 0.3, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+            pts.append(c + [shift[f], 0, 0])
+            labels.append(np.full(len(c), CUBE0))
+        out.append((np.concatenate(pts).astype(np.float32), np.concatenate(labels).astype(np.uint8)))
+    return Episode("000000", "Env1", "train", out, shapes)
+
+
+def net(seed: int = 0, history: int = 2) -> DynamicsNet:
+    torch.manual_seed(seed)
+    return DynamicsNet(history=history, hidden=32, steps=2, displacement_scale=0.03, radius=0.35)
+
+
+def graph_of(ep: Episode, t: int, pts: np.ndarray | None = None, shift=(0.0, 0.0, 0.0)):
+    p, labels = ep.frames[t]
+    p = p if pts is None else pts
+    spos, shist, snext = ep.shape_state(t, 2)
+    s = np.asarray(shift, np.float32)
+    return build_graph(torch.as_tensor(p + s), labels, torch.zeros(len(p), 2, 3), spos + s, shist, snext, 0.35)
+
+
+# --- graphs ---------------------------------------------------------------------------
+def test_radius_graph_equals_brute_force_including_points_at_delta():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0, 1, (120, 3))
+    x = np.concatenate([x, [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.25, 0.0]]])  # exactly 0.5 and 0.25 apart
+    for r in (0.5, 0.25, 0.2):
+        fast = set(zip(*radius_edges(x, r), strict=True))
+        naive = set(zip(*radius_edges_naive(x, r), strict=True))
+        assert fast == naive and len(fast) > 0
+        assert all((j, i) in fast for i, j in fast) and all(i != j for i, j in fast)
+    n = len(x)
+    assert (n - 3, n - 2) in set(zip(*radius_edges(x, 0.5), strict=True))
+
+
+def test_graph_holds_only_the_shape_points_in_reach_and_shapes_only_send():
+    ep = toy_episode()
+    g = graph_of(ep, 3)
+    assert g.objects == len(ep.frames[3][0])
+    shapes = g.pos[g.objects:].numpy()
+    assert 0 < len(shapes) <= ep.shapes.shape[1]
+    d = np.linalg.norm(shapes[:, None] - ep.frames[3][0][None], axis=-1).min(1)
+    assert (d <= 0.35 + 1e-6).all()
+    assert (g.cls[g.receivers] != SHAPE_CLASS).all() and (g.cls[g.senders] == SHAPE_CLASS).any()
+
+
+def test_batched_graphs_predict_what_each_graph_predicts_alone():
+    ep = toy_episode()
+    model = net()
+    gs = [graph_of(ep, t) for t in (1, 4)]
+    batch, slices = batch_graphs(gs)
+    together = model(batch)
+    for g, sl in zip(gs, slices, strict=True):
+        torch.testing.assert_close(together[sl], model(g)[: g.objects], atol=1e-5, rtol=1e-5)
+
+
+# --- the network ----------------------------------------------------------------------
+def test_normaliser_round_trips():
+    norm = Normaliser(0.03, 0.2)
+    d = torch.randn(10, 3)
+    torch.testing.assert_close(norm.displacement_inverse(norm.displacement(d)), d)
+    torch.testing.assert_close(norm.offset_inverse(norm.offset(d)), d)
+
+
+def test_aggregate_equals_naive():
+    m, r = torch.randn(50, 4), torch.randint(0, 9, (50,))
+    torch.testing.assert_close(aggregate(m, r, 10), aggregate_naive(m, r, 10))
+
+
+def test_translation_invariance():
+    ep, model = toy_episode(), net()
+    a = model(graph_of(ep, 3))
+    b = model(graph_of(ep, 3, shift=(3.0, -2.0, 1.5)))
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_permutation_equivariance():
+    ep, model = toy_episode(), net()
+    pts, labels = ep.frames[3]
+    perm = np.random.default_rng(0).permutation(len(pts))
+    spos, shist, snext = ep.shape_state(3, 2)
+    a = model(build_graph(torch.as_tensor(pts), labels, torch.zeros(len(pts), 2, 3), spos, shist, snext, 0.35))
+    b = model(build_graph(torch.as_tensor(pts[perm]), labels[perm], torch.zeros(len(pts), 2, 3), spos, shist, snext,
+                          0.35))  # fmt: skip
+    torch.testing.assert_close(a[: len(pts)][perm], b[: len(pts)], atol=1e-5, rtol=1e-5)
+
+
+def test_shapes_move_as_known():
+    ep, model = toy_episode(), net()
+    g = graph_of(ep, 2)
+    disp = model(g)
+    torch.testing.assert_close(disp[g.objects:], g.next_disp[g.objects:])
+
+
+# --- the rigid constraint -------------------------------------------------------------
+def test_rigid_fit_recovers_a_known_motion_and_projects_to_an_exact_rigid_motion():
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(27, 3))
+    R, t = random_rotation(rng), rng.normal(size=3)
+    dst = src @ R.T + t
+    r, tt = rigid_fit(torch.as_tensor(src), torch.as_tensor(dst))
+    np.testing.assert_allclose(r.numpy(), R, atol=1e-8)
+    np.testing.assert_allclose(tt.numpy(), t, atol=1e-8)
+    # a noisy prediction is replaced by a rigid one: pairwise distances are kept exactly
+    pos = torch.as_tensor(src, dtype=torch.float64)
+    disp = torch.as_tensor(dst - src + rng.normal(scale=0.05, size=src.shape))
+    inst = torch.zeros(27, dtype=torch.long)
+    moved = (pos + rigid_project(pos, disp, inst)).numpy()
+    np.testing.assert_allclose(np.linalg.norm(moved[:, None] - moved[None], axis=-1),
+                               np.linalg.norm(src[:, None] - src[None], axis=-1), atol=1e-10)  # fmt: skip
+    r2, _ = rigid_fit(pos, torch.as_tensor(moved))
+    np.testing.assert_allclose(r2.numpy() @ r2.numpy().T, np.eye(3), atol=1e-10)
+    assert np.linalg.det(r2.numpy()) == pytest.approx(1.0)
+
+
+def test_rigid_projection_has_finite_gradients_for_an_isotropic_cube():
+    c = np.stack(np.meshgrid(*[np.linspace(0, 0.2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pos = torch.as_tensor(c, dtype=torch.float32)
+    disp = torch.zeros_like(pos, requires_grad=True)  # identity motion: the SVD's worst case
+    out = rigid_project(pos, disp + 0.01, torch.zeros(len(c), dtype=torch.long))
+    (out**2).sum().backward()
+    assert torch.isfinite(disp.grad).all()
+
+
+# --- losses ---------------------------------------------------------------------------
+def test_chamfer_and_spacing_against_naive_and_by_hand():
+    a = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    b = torch.tensor([[0.0, 0.5, 0.0]])
+    # a -> b: (0.25 + 1.25) / 2; b -> a: 0.25
+    assert float(chamfer(a, b)) == pytest.approx(0.75 + 0.25)
+    assert float(chamfer_naive(a, b)) == pytest.approx(1.0)
+    assert chamfer_np(a.numpy(), b.numpy()) == pytest.approx(1.0)
+    x = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    # two points 0.05 apart, gap 0.08: 2 * 0.03^2; the far one adds nothing
+    assert float(spacing_loss(x, 0.08)) == pytest.approx(2 * 0.03**2)
+    rng = torch.Generator().manual_seed(0)
+    p, q = torch.rand(13, 3, generator=rng), torch.rand(7, 3, generator=rng)
+    assert float(chamfer(p, q)) == pytest.approx(float(chamfer_naive(p, q)), rel=1e-5)
+    assert float(spacing_loss(p, 0.3)) == pytest.approx(float(spacing_loss_naive(p, 0.3)), rel=1e-5)
+    assert chamfer_np(np.zeros((0, 3)), q.numpy()) != chamfer_np(np.zeros((0, 3)), q.numpy())  # NaN when empty
+
+
+def test_losses_and_gradients_are_finite():
+    ep, model = toy_episode(), net()
+    loss = windows_loss(model, [ep], [(0, 0), (0, 3)], ST)
+    loss["total"].backward()
+    assert all(torch.isfinite(v) for v in loss.values())
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_displacement_history_is_newest_first_and_zero_before_the_start():
+    track = np.arange(5, dtype=np.float32)[:, None, None] * np.ones((1, 2, 3), np.float32) ** 2
+    h = displacement_history(track.cumsum(0), 2, 3)
+    np.testing.assert_allclose(h[0, :, 0], [2.0, 1.0, 0.0])
+
+
+# --- training -------------------------------------------------------------------------
+def small_params(params, **size):
+    d = params.dynamics
+    sizes = dict(d.sizes)
+    sizes["tiny"] = dataclasses.replace(sizes["tiny"], **size)
+    radius = {s: {**d.radius[s], "tiny": 0.35} for s in d.radius}
+    d_min = {s: {**d.spacing_d_min[s], "tiny": 0.01} for s in d.spacing_d_min}  # the toy's random points crowd
+    return dataclasses.replace(params, dynamics=dataclasses.replace(d, sizes=sizes, hidden=32, history=2,
+                                                                     radius=radius, spacing_d_min=d_min))  # fmt: skip
+
+
+def test_tiny_overfit_halves_the_loss(params, tmp_path):
+    ep = toy_episode(frames=6, resample=False)
+    p = small_params(params, epochs={s: 60 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                     learning_rate=3e-3, batch_size=4, val_every=1000, checkpoint_every=1000)  # fmt: skip
+    tr = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "d.pt")
+    before = tr.validate()
+    tr.run()
+    assert tr.validate() < 0.5 * before
+
+
+def test_resume_equals_uninterrupted(params, tmp_path):
+    ep, val = toy_episode(frames=6), toy_episode(frames=6, seed=1)
+    p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                     batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
+    full = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "a.pt")
+    full.run()
+    first = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
+    first.total_steps = 2
+    first.run()
+    second = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
+    assert second.resume() and second.step == 2
+    second.run()
+    for (name, a), b in zip(full.model.state_dict().items(), second.model.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, msg=name, atol=0, rtol=0)
+
+
+def test_changed_config_refuses_to_resume(params, tmp_path):
+    ep = toy_episode(frames=4)
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt").run()
+    q = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, spacing_weight=0.0))
+    with pytest.raises(TrainingError, match="spacing_weight"):
+        Trainer(q, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt").resume()
+
+
+def test_nan_guard_names_the_step_and_keeps_the_checkpoint(params, tmp_path):
+    ep = toy_episode(frames=6)
+    p = small_params(params, epochs={s: 3 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                     batch_size=2, checkpoint_every=1)  # fmt: skip
+    tr = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "n.pt")
+    tr.train_step()
+    tr.step = 1
+    from intphys.perception.train import save_checkpoint
+
+    save_checkpoint(tr.checkpoint, tr.state())
+    with torch.no_grad():
+        tr.model.predictor[-1].bias.fill_(math.nan)
+    with pytest.raises(TrainingError, match="step 2"):
+        tr.run()
+    assert torch.load(tr.checkpoint, weights_only=False)["step"] == 1
+
+
+# --- rollouts -------------------------------------------------------------------------
+def test_rollouts_and_trivial_predictors():
+    ep, model = toy_episode(frames=6), net()
+    for frames in (rollout(model, ep, ST), rollout_static(ep), rollout_follow_shape(ep)):
+        assert len(frames) == ep.length and all(len(p) == len(ep.frames[0][0]) for p, _ in frames)
+    follow = rollout_follow_shape(ep)
+    # the toy's points ride the box: following the nearest shape point is exact in x
+    np.testing.assert_allclose(follow[-1][0].mean(0)[0] - follow[0][0].mean(0)[0],
+                               ep.shapes[-1, 0, 0] - ep.shapes[0, 0, 0], atol=1e-5)  # fmt: skip
+    assert chamfer_per_object(follow[-1], ep.frames[-1]) < chamfer_per_object(rollout_static(ep)[-1], ep.frames[-1])
+
+
+def test_tracked_particles_keep_rows_and_counts():
+    ep = toy_episode(frames=4)
+    track = np.stack([f[0] for f in ep.frames])
+    ep.truth, ep.truth_labels = track, ep.frames[0][1]
+    tr = tracked_particles(ep, min_points=4)
+    assert tr.track is not None and tr.track.shape[0] == 4
+    assert (tr.frames[2][1] == tr.frames[0][1]).all()
+    np.testing.assert_allclose(tr.point_history(2, 2)[:, 0], tr.track[2] - tr.track[1])
+
+
+def test_top_eigenvector_gradient_matches_finite_differences():
+    from intphys.dynamics.model import _TopEigenvector
+
+    a = torch.randn(4, 4, dtype=torch.float64)
+    n = (a + a.T).requires_grad_(True)
+
+    def f(m):
+        v = _TopEigenvector.apply(0.5 * (m + m.T))
+        return (v * torch.sign(v[0])) @ torch.arange(1.0, 5.0, dtype=torch.float64)
+
+    assert torch.autograd.gradcheck(f, (n,))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -65,15 +66,17 @@ def evaluate_split(
     summary: dict = {}
     mean_curves = {}
     for key, cs in per.items():
-        arr = np.stack(cs)  # (trajectories, steps)
-        with np.errstate(all="ignore"):
-            mean_curves[key] = np.nanmean(arr, 0) if np.isfinite(arr).any() else np.full(arr.shape[1], np.nan)
+        arr = np.stack(cs)  # (trajectories, steps since the start), NaN-padded
+        with warnings.catch_warnings():  # a step no trajectory reaches has no mean: NaN, said in the CSV as ""
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean_curves[key] = np.nanmean(arr, 0)
         name, target = key.split("/")
         finite = np.isfinite(arr)
+        last = [row[f][-1] for row, f in zip(arr, finite, strict=True) if f.any()]  # each trajectory's final value
         summary.setdefault(name, {})[target] = {
             "chamfer_mean": float(np.nanmean(arr)) if finite.any() else None,
-            "chamfer_last": float(np.nanmean(arr[:, -1])) if finite[:, -1].any() else None,
-            "steps_without_value": int((~finite).sum()),
+            "chamfer_last": float(np.mean(last)) if last else None,
+            "steps_with_value": int(finite.sum()),
         }
     summary["trajectories"] = len(episodes)
     summary["trajectories_without_points"] = sum(s is None for s in starts)

@@ -175,9 +175,10 @@ stages:
       plots:
         - plots/dynamics/${item}/rollout.gif:
             cache: false
-        - dvclive/dynamics/${item}/plots/metrics:
+        - dvclive/dynamics/${item}/plots/metrics:  # persisted with the checkpoint: a resumed run appends
             x: step
             cache: false
+            persist: true
 
 plots:
   - extracted points per object, FluidPour:

@@ -54,7 +54,8 @@ def main() -> None:
     print(f"hidden {d.hidden}, L = {d.propagation_steps}, history {d.history}, {args.threads} threads")
     print("nodes | edges (object + shape) | neighbours | graph ms | network ms | step ms | target")
     for nodes, target in ((300, 20.0), (700, 50.0)):
-        pts, labels, floor, hist, nxt = scene(nodes, 25.0, radius, d.history, rng)
+        # 33 in the bulk gives about 25 on average, the box faces having fewer
+        pts, labels, floor, hist, nxt = scene(nodes, 33.0, radius, d.history, rng)
         x = torch.as_tensor(pts)
         zeros = torch.zeros(nodes, d.history, 3)
         graph_t, net_t, step_t = [], [], []

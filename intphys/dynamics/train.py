@@ -276,6 +276,8 @@ class Trainer:
 
     def run(self, progress: Callable[[int], None] | None = None) -> None:
         self.model.train()
+        if self.total_steps == 0:  # nothing to train on: the untrained model is still the stage's checkpoint
+            save_checkpoint(self.checkpoint, self.state())
         while self.step < self.total_steps:
             losses = self.train_step()
             row = {"train/loss": losses["total"], "train/chamfer": losses["chamfer"],

@@ -276,8 +276,10 @@ class Trainer:
 
     def run(self, progress: Callable[[int], None] | None = None) -> None:
         self.model.train()
-        if self.total_steps == 0:  # nothing to train on: the untrained model is still the stage's checkpoint
-            save_checkpoint(self.checkpoint, self.state())
+        if self.total_steps == 0:  # nothing to train on: the untrained model is still the stage's checkpoint,
+            save_checkpoint(self.checkpoint, self.state())  # and its curves hold the one row there is
+            if self.on_log is not None:
+                self.on_log(0, {"lr": self.optimizer.param_groups[0]["lr"]})
         while self.step < self.total_steps:
             losses = self.train_step()
             row = {"train/loss": losses["total"], "train/chamfer": losses["chamfer"],

@@ -35,6 +35,8 @@ from intphys.perception.train import (
     TrainingError,
     _plain,
     config_diff,
+    guarded_step,
+    load_matching,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -223,11 +225,7 @@ class Trainer:
     def resume(self) -> bool:
         if not self.checkpoint.exists():
             return False
-        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
-        diff = config_diff(state["config"], self.config)
-        if diff:
-            raise TrainingError(f"{self.checkpoint}: made with other values of {', '.join(diff)}; "
-                                "delete it to train from scratch with the new params")  # fmt: skip
+        state = load_matching(self.checkpoint, self.config)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -259,18 +257,7 @@ class Trainer:
         b = self.size.batch_size
         batch = [self.windows[i] for i in order[pos * b:(pos + 1) * b]]
         losses = windows_loss(self.model, self.train, batch, self.st, self.device)
-        for name, value in losses.items():
-            if not torch.isfinite(value):
-                raise TrainingError(f"step {self.step + 1}: the {name} loss is {value.item()}; "
-                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
-        self.optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        for name, prm in self.model.named_parameters():
-            if prm.grad is not None and not torch.isfinite(prm.grad).all():
-                raise TrainingError(f"step {self.step + 1}: non-finite gradient of {name} "
-                                    f"(loss {float(losses['total']):.4g}); the last good checkpoint is "
-                                    f"{self.checkpoint}")  # fmt: skip
-        self.optimizer.step()
+        guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}
 

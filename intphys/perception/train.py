@@ -155,6 +155,34 @@ def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def load_matching(path: Path, config: dict) -> dict:
+    """A checkpoint's state, refused (naming the keys) when made under another config."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    diff = config_diff(state["config"], config)
+    if diff:
+        raise TrainingError(f"{path}: made with other values of {', '.join(diff)}; "
+                            "delete it to train from scratch with the new params")  # fmt: skip
+    return state
+
+
+def guarded_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, losses: dict[str, torch.Tensor],
+                 step: int, checkpoint: Path) -> None:  # fmt: skip
+    """Backward of ``losses["total"]`` and one optimiser step, stopped with an error naming
+    the step (and the loss term or parameter) on a non-finite loss or gradient."""
+    for name, value in losses.items():
+        if not torch.isfinite(value):
+            raise TrainingError(f"step {step + 1}: the {name} loss is {value.item()}; "
+                                f"the last good checkpoint is {checkpoint}")  # fmt: skip
+    optimizer.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    for name, prm in model.named_parameters():
+        if prm.grad is not None and not torch.isfinite(prm.grad).all():
+            total = float(losses["total"])
+            raise TrainingError(f"step {step + 1}: non-finite gradient of {name} (loss {total:.4g}); "
+                                f"the last good checkpoint is {checkpoint}")  # fmt: skip
+    optimizer.step()
+
+
 @dataclasses.dataclass
 class Trainer:
     """Everything one training run needs, built by the stage."""
@@ -222,13 +250,7 @@ class Trainer:
         """Load the checkpoint if there is one; refuse one made under another config."""
         if not self.checkpoint.exists():
             return False
-        state = torch.load(self.checkpoint, map_location="cpu", weights_only=False)
-        diff = config_diff(state["config"], self.config)
-        if diff:
-            raise TrainingError(
-                f"{self.checkpoint}: made with other values of {', '.join(diff)}; "
-                "delete it to train from scratch with the new params"
-            )
+        state = load_matching(self.checkpoint, self.config)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -257,18 +279,7 @@ class Trainer:
         batch = make_batch(self.source, [self.train_frames[i] for i in idx], pp.input_views,
                            self.size.rays_per_frame, pp.foreground_fraction, self.rng)  # fmt: skip
         losses = self.loss(batch.to(self.device), self.gen)
-        for name, value in losses.items():
-            if not torch.isfinite(value):
-                raise TrainingError(f"step {self.step + 1}: the {name} loss is {value.item()}; "
-                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
-        self.optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        for name, prm in self.model.named_parameters():
-            if prm.grad is not None and not torch.isfinite(prm.grad).all():
-                total = float(losses["total"])
-                raise TrainingError(f"step {self.step + 1}: non-finite gradient of {name} (loss {total:.4g}); "
-                                    f"the last good checkpoint is {self.checkpoint}")  # fmt: skip
-        self.optimizer.step()
+        guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}
 

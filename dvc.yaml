@@ -180,6 +180,151 @@ stages:
             cache: false
             persist: true
 
+  train_dynamics_ablation:  # the paper's ablation: GranularPush's dynamics without the spacing loss
+    cmd: >-
+      python stages/train_dynamics.py --scene GranularPush --ablation no_spacing --params params.yaml
+      --points data/points/GranularPush.zarr --sim data/sim/GranularPush.zarr --render data/render/GranularPush.zarr
+      --checkpoint models/ablation/GranularPush_no_spacing.pt --rollouts data/ablation/GranularPush_no_spacing.zarr
+      --metrics metrics/ablation/GranularPush_no_spacing.json --plots plots/ablation/GranularPush_no_spacing
+      --live dvclive/ablation/GranularPush_no_spacing
+    deps:
+      - stages/train_dynamics.py
+      - intphys/__init__.py
+      - intphys/cli.py
+      - intphys/config.py
+      - intphys/labels.py
+      - intphys/io
+      - intphys/dynamics
+      - intphys/metrics
+      - intphys/perception
+      - intphys/points
+      - intphys/render
+      - data/points/GranularPush.zarr
+      - data/sim/GranularPush.zarr
+      - data/render/GranularPush.zarr
+    params:
+      - scale
+      - seed
+      - points.min_points
+      - dynamics
+    outs:
+      - models/ablation/GranularPush_no_spacing.pt:
+          persist: true
+      - data/ablation/GranularPush_no_spacing.zarr
+      - plots/ablation/GranularPush_no_spacing/chamfer_ind.csv:
+          cache: false
+      - plots/ablation/GranularPush_no_spacing/chamfer_ood.csv:
+          cache: false
+    metrics:
+      - metrics/ablation/GranularPush_no_spacing.json:
+          cache: false
+    plots:
+      - plots/ablation/GranularPush_no_spacing/rollout.gif:
+          cache: false
+      - dvclive/ablation/GranularPush_no_spacing/plots/metrics:
+          x: step
+          cache: false
+          persist: true
+
+  wide_pusher:  # the paper's wider-pusher test on GranularPush
+    cmd: >-
+      python stages/wide_pusher.py --params params.yaml --render data/render/GranularPush.zarr
+      --sim data/sim/GranularPush.zarr --points data/points/GranularPush.zarr
+      --perception models/perception/GranularPush.pt --dynamics models/dynamics/GranularPush.pt
+      --out data/wide_pusher --metrics metrics/wide_pusher.json --plots plots/wide_pusher
+    deps:
+      - stages/wide_pusher.py
+      - intphys/__init__.py
+      - intphys/cli.py
+      - intphys/config.py
+      - intphys/labels.py
+      - intphys/io
+      - intphys/dynamics
+      - intphys/metrics
+      - intphys/perception
+      - intphys/points
+      - intphys/render
+      - intphys/sim
+      - data/render/GranularPush.zarr
+      - data/sim/GranularPush.zarr
+      - data/points/GranularPush.zarr
+      - models/perception/GranularPush.pt
+      - models/dynamics/GranularPush.pt
+    params:
+      - scale
+      - seed
+      - scales
+      - units
+      - split
+      - scenes.GranularPush
+      - simulate
+      - render
+      - perception
+      - points
+      - dynamics
+      - evaluate.wide_pusher
+      - evaluate.gif_fps
+    outs:
+      - data/wide_pusher
+      - plots/wide_pusher:
+          cache: false
+    metrics:
+      - metrics/wide_pusher.json:
+          cache: false
+
+  train_baselines:
+    foreach: ${scene_names}
+    do:
+      cmd: >-
+        python stages/train_baselines.py --scene ${item} --params params.yaml --render data/render/${item}.zarr
+        --sim data/sim/${item}.zarr --points data/points/${item}.zarr --checkpoints models/baselines/${item}
+        --rollouts data/baselines/${item}.zarr --metrics metrics/baselines/${item}.json
+        --plots plots/baselines/${item} --live dvclive/baselines/${item}
+      deps:
+        - stages/train_baselines.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/baselines
+        - intphys/io
+        - intphys/dynamics
+        - intphys/metrics
+        - intphys/perception
+        - intphys/points
+        - intphys/render
+        - data/render/${item}.zarr
+        - data/sim/${item}.zarr
+        - data/points/${item}.zarr
+      params:
+        - scale
+        - seed
+        - baselines
+        - perception
+        - points
+      outs:
+        - models/baselines/${item}:
+            persist: true
+        - data/baselines/${item}.zarr
+        - plots/baselines/${item}/chamfer_ind.csv:
+            cache: false
+        - plots/baselines/${item}/chamfer_ood.csv:
+            cache: false
+      metrics:
+        - metrics/baselines/${item}.json:
+            cache: false
+      plots:
+        - plots/baselines/${item}/reconstruction.png:
+            cache: false
+        - dvclive/baselines/${item}/nerfdy/plots/metrics:
+            x: step
+            cache: false
+            persist: true
+        - dvclive/baselines/${item}/ae/plots/metrics:
+            x: step
+            cache: false
+            persist: true
+
 plots:
   - extracted points per object, FluidPour:
       x: frame

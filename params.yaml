@@ -249,3 +249,28 @@ dynamics:
   preview:
     trajectory: 0
     gif_fps: 10.0
+
+baselines:                          # NeRF-dy and the GQN-like autoencoder (README: what was followed, what chosen)
+  device: auto
+  threads: 2
+  encoder_channels: [32, 64, 128, 128]   # per-view CNN (rgb + one-hot colour-prior mask), stride 2 each
+  dynamics_hidden: 256              # latent dynamics MLP
+  lr_factor: 0.2                    # reduce by 80% ...
+  lr_patience: 3                    # ... after 3 validation checks without improvement
+  sizes:                            # representation: same frames x rays x samples per step as perception
+    tiny: {latent: 32, nerf_width: 32, nerf_blocks: 2, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16,
+           learning_rate: 5.0e-4, dynamics_steps: 200, dynamics_batch: 8, dynamics_rollout_steps: 2,
+           dynamics_learning_rate: 1.0e-3, val_every: 25, checkpoint_every: 50}
+    default: {latent: 128, nerf_width: 96, nerf_blocks: 4, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32,
+              learning_rate: 5.0e-4, dynamics_steps: 3000, dynamics_batch: 32, dynamics_rollout_steps: 5,
+              dynamics_learning_rate: 1.0e-3, val_every: 50, checkpoint_every: 100}
+    paper: {latent: 256, nerf_width: 512, nerf_blocks: 5, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64,
+            learning_rate: 1.0e-4, dynamics_steps: 100000, dynamics_batch: 32, dynamics_rollout_steps: 10,
+            dynamics_learning_rate: 1.0e-4, val_every: 1000, checkpoint_every: 1000}
+
+evaluate:
+  wide_pusher:                      # GranularPush again with a wider pusher; the model trained on the normal one
+    width_scales: [2.0, 5.0]        # the paper's 2x and 5x
+    trajectories: {tiny: 1, default: 4, paper: 20}
+  gif_fps: 10.0
+  gif_trajectory: 0

@@ -692,6 +692,96 @@ class DynamicsParams:
 
 
 @dataclass(frozen=True)
+class BaselinesSizeParams:
+    """Model size and training budget of the baselines at one scale."""
+
+    latent: int
+    """Size of the one latent vector per scene state (NeRF-dy, AE)."""
+    nerf_width: int
+    """Width of NeRF-dy's decoder (a fully connected ResNet, like ours)."""
+    nerf_blocks: int
+    steps: int
+    """Optimiser steps of the representation (encoder and decoder, per-frame reconstruction)."""
+    batch_frames: int
+    rays_per_frame: int
+    """NeRF-dy's rays per frame; the AE decodes its target views in full."""
+    samples_per_ray: int
+    learning_rate: float
+    dynamics_steps: int
+    """Optimiser steps of the latent dynamics model, after the representation."""
+    dynamics_batch: int
+    dynamics_rollout_steps: int
+    """Steps of each training rollout of the latent dynamics (each prediction fed back)."""
+    dynamics_learning_rate: float
+    val_every: int
+    checkpoint_every: int
+
+    def _validate(self, key: str) -> None:
+        for f in dataclasses.fields(self):
+            _positive(getattr(self, f.name), f"{key}.{f.name}")
+
+
+@dataclass(frozen=True)
+class BaselinesParams:
+    """NeRF-dy and the GQN-like autoencoder (the paper's section 4 "Baselines")."""
+
+    device: Literal["cpu", "cuda", "auto"]
+    threads: int
+    encoder_channels: tuple[int, ...]
+    """Channels of the per-view CNN's stride-2 convolutions."""
+    dynamics_hidden: int
+    """Width of the latent dynamics MLP (3 layers)."""
+    lr_factor: float
+    lr_patience: int
+    sizes: dict[ScaleName, BaselinesSizeParams]
+
+    def _validate(self, key: str) -> None:
+        _positive(self.threads, f"{key}.threads")
+        _positive(self.dynamics_hidden, f"{key}.dynamics_hidden")
+        _positive(self.lr_patience, f"{key}.lr_patience")
+        if not self.encoder_channels:
+            raise ConfigError(f"{key}.encoder_channels: expected at least one layer")
+        for i, c in enumerate(self.encoder_channels):
+            _positive(c, f"{key}.encoder_channels[{i}]")
+        if not 0 < self.lr_factor < 1:
+            raise ConfigError(f"{key}.lr_factor: expected a number in (0, 1), got {self.lr_factor}")
+        _require(self.sizes, typing.get_args(ScaleName), f"{key}.sizes")
+
+
+@dataclass(frozen=True)
+class WidePusherParams:
+    width_scales: tuple[float, ...]
+    """Pusher widths, in multiples of the trained one (paper: 2 and 5)."""
+    trajectories: dict[ScaleName, int]
+    """The first this-many InD test trajectories are simulated again with each width
+    (same seeds: same piles and pushes)."""
+
+    def _validate(self, key: str) -> None:
+        if not self.width_scales:
+            raise ConfigError(f"{key}.width_scales: expected at least one width")
+        for i, w in enumerate(self.width_scales):
+            _positive(w, f"{key}.width_scales[{i}]")
+        _require(self.trajectories, typing.get_args(ScaleName), f"{key}.trajectories")
+        for scale, n in self.trajectories.items():
+            _positive(n, f"{key}.trajectories.{scale}")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """The evaluate stage and the extra experiments it reports."""
+
+    wide_pusher: WidePusherParams
+    gif_fps: float
+    gif_trajectory: int
+    """Index among the InD (and OoD) test trajectories of the one in the comparison GIFs."""
+
+    def _validate(self, key: str) -> None:
+        _positive(self.gif_fps, f"{key}.gif_fps")
+        if self.gif_trajectory < 0:
+            raise ConfigError(f"{key}.gif_trajectory: expected an integer >= 0, got {self.gif_trajectory}")
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole params file; stages read ``scale_params`` and their own section."""
 
@@ -706,6 +796,8 @@ class Params:
     perception: PerceptionParams
     points: PointsParams
     dynamics: DynamicsParams
+    baselines: BaselinesParams
+    evaluate: EvaluateParams
     source: str = field(default="params.yaml", compare=False)
 
     @property

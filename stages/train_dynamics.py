@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--metrics", required=True, help="metrics JSON")
     ap.add_argument("--plots", required=True, help="folder for the curves and the GIF")
     ap.add_argument("--live", required=True, help="dvclive folder of the training curves")
+    ap.add_argument("--ablation", choices=["no_spacing"], help="no_spacing: train without the spacing loss "
+                    "(sigma = 0), the paper's ablation; other outputs, same params")  # fmt: skip
     args = ap.parse_args(argv)
     setup_logging()
     p = load_or_exit(args.params)
@@ -91,7 +93,8 @@ def main(argv: list[str] | None = None) -> None:
         val = [tracked_particles(e, p.points.min_points) for e in val]
     ckpt, live = Path(args.checkpoint), Path(args.live)
     try:
-        trainer = Trainer(p, args.scene, train, val, ckpt, device=device)
+        spacing_weight = 0.0 if args.ablation == "no_spacing" else None
+        trainer = Trainer(p, args.scene, train, val, ckpt, spacing_weight=spacing_weight, device=device)
         resumed = trainer.resume()
     except TrainingError as e:
         log.error("%s", e)

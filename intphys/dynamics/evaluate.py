@@ -60,7 +60,20 @@ def evaluate_split(
             for target, c in curves(ep, frames[start:], start).items():  # indexed by steps since the start
                 per.setdefault(f"{name}/{target}", []).append(np.pad(c, (0, start), constant_values=np.nan))
     horizon = max((ep.length for ep in episodes), default=1) - 1
-    for name in PREDICTORS:  # every column exists, NaN where no trajectory had points
+    summary, mean_curves = summarise_curves(per, PREDICTORS, horizon)
+    summary["trajectories"] = len(episodes)
+    summary["trajectories_without_points"] = sum(s is None for s in starts)
+    summary["trajectories_starting_later"] = sum(s is not None and s > 0 for s in starts)
+    return summary, mean_curves, first
+
+
+def summarise_curves(per: dict[str, list[np.ndarray]], predictors: tuple[str, ...],
+                     horizon: int) -> tuple[dict, dict[str, np.ndarray]]:  # fmt: skip
+    """Per-trajectory curves ``per["<predictor>/<target>"]`` (NaN-padded, indexed by
+    steps since each rollout's start) -> per predictor and target the horizon mean, the
+    mean of each trajectory's final value and the steps with a value; and the mean
+    curve per step. Every predictor gets both targets, NaN where nothing had points."""
+    for name in predictors:
         for target in ("extracted", "truth"):
             per.setdefault(f"{name}/{target}", [np.full(horizon, np.nan)])
     summary: dict = {}
@@ -78,10 +91,7 @@ def evaluate_split(
             "chamfer_last": float(np.mean(last)) if last else None,
             "steps_with_value": int(finite.sum()),
         }
-    summary["trajectories"] = len(episodes)
-    summary["trajectories_without_points"] = sum(s is None for s in starts)
-    summary["trajectories_starting_later"] = sum(s is not None and s > 0 for s in starts)
-    return summary, mean_curves, first
+    return summary, mean_curves
 
 
 def write_curves_csv(path: str | Path, mean_curves: dict[str, np.ndarray]) -> None:

@@ -1,0 +1,1 @@
+"""NeRF-dy and the GQN-like autoencoder, the paper's baselines."""

@@ -325,6 +325,76 @@ stages:
             cache: false
             persist: true
 
+  evaluate:
+    cmd: >-
+      python stages/evaluate.py --params params.yaml --root . --report reports/results.md
+      --metrics metrics/evaluate.json
+    deps:
+      - stages/evaluate.py
+      - intphys/__init__.py
+      - intphys/cli.py
+      - intphys/config.py
+      - intphys/labels.py
+      - intphys/report.py
+      - intphys/io
+      - intphys/perception
+      - intphys/points
+      - intphys/render
+      - metrics/perception/FluidPour.json
+      - metrics/perception/FluidCubeShake.json
+      - metrics/perception/GranularPush.json
+      - metrics/baselines/FluidPour.json
+      - metrics/baselines/FluidCubeShake.json
+      - metrics/baselines/GranularPush.json
+      - metrics/dynamics/FluidPour.json
+      - metrics/dynamics/FluidCubeShake.json
+      - metrics/dynamics/GranularPush.json
+      - metrics/ablation/GranularPush_no_spacing.json
+      - metrics/wide_pusher.json
+      - plots/dynamics/FluidPour/chamfer_ind.csv
+      - plots/baselines/FluidPour/chamfer_ind.csv
+      - plots/dynamics/FluidPour/chamfer_ood.csv
+      - plots/baselines/FluidPour/chamfer_ood.csv
+      - plots/dynamics/FluidCubeShake/chamfer_ind.csv
+      - plots/baselines/FluidCubeShake/chamfer_ind.csv
+      - plots/dynamics/FluidCubeShake/chamfer_ood.csv
+      - plots/baselines/FluidCubeShake/chamfer_ood.csv
+      - plots/dynamics/GranularPush/chamfer_ind.csv
+      - plots/baselines/GranularPush/chamfer_ind.csv
+      - plots/dynamics/GranularPush/chamfer_ood.csv
+      - plots/baselines/GranularPush/chamfer_ood.csv
+      - plots/ablation/GranularPush_no_spacing/chamfer_ind.csv
+      - plots/ablation/GranularPush_no_spacing/chamfer_ood.csv
+      - plots/wide_pusher
+      - data/sim/FluidPour.zarr
+      - data/render/FluidPour.zarr
+      - data/rollouts/FluidPour.zarr
+      - data/baselines/FluidPour.zarr
+      - data/sim/FluidCubeShake.zarr
+      - data/render/FluidCubeShake.zarr
+      - data/rollouts/FluidCubeShake.zarr
+      - data/baselines/FluidCubeShake.zarr
+      - data/sim/GranularPush.zarr
+      - data/render/GranularPush.zarr
+      - data/rollouts/GranularPush.zarr
+      - data/baselines/GranularPush.zarr
+    params:
+      - scale
+      - seed
+      - perception.sizes
+      - baselines.sizes
+      - dynamics.sizes
+      - dynamics.rollout_steps
+      - evaluate
+    outs:
+      - reports/results.md:
+          cache: false
+      - reports/figures:
+          cache: false
+    metrics:
+      - metrics/evaluate.json:
+          cache: false
+
 plots:
   - extracted points per object, FluidPour:
       x: frame
@@ -342,23 +412,39 @@ plots:
       x: step
       y:
         plots/dynamics/FluidPour/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/FluidPour/chamfer_ind.csv: [nerfdy_truth]
   - rollout Chamfer to the particles, OoD, FluidPour:
       x: step
       y:
         plots/dynamics/FluidPour/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/FluidPour/chamfer_ood.csv: [nerfdy_truth]
   - rollout Chamfer to the particles, InD, FluidCubeShake:
       x: step
       y:
         plots/dynamics/FluidCubeShake/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/FluidCubeShake/chamfer_ind.csv: [nerfdy_truth]
   - rollout Chamfer to the particles, OoD, FluidCubeShake:
       x: step
       y:
         plots/dynamics/FluidCubeShake/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/FluidCubeShake/chamfer_ood.csv: [nerfdy_truth]
   - rollout Chamfer to the particles, InD, GranularPush:
       x: step
       y:
         plots/dynamics/GranularPush/chamfer_ind.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/GranularPush/chamfer_ind.csv: [nerfdy_truth]
   - rollout Chamfer to the particles, OoD, GranularPush:
       x: step
       y:
         plots/dynamics/GranularPush/chamfer_ood.csv: [model_truth, static_truth, follow_shape_truth]
+        plots/baselines/GranularPush/chamfer_ood.csv: [nerfdy_truth]
+  - spacing-loss ablation, GranularPush, InD:
+      x: step
+      y:
+        plots/dynamics/GranularPush/chamfer_ind.csv: [model_truth]
+        plots/ablation/GranularPush_no_spacing/chamfer_ind.csv: [model_truth]
+  - spacing-loss ablation, GranularPush, OoD:
+      x: step
+      y:
+        plots/dynamics/GranularPush/chamfer_ood.csv: [model_truth]
+        plots/ablation/GranularPush_no_spacing/chamfer_ood.csv: [model_truth]

@@ -6,6 +6,7 @@ import ast
 import json
 from pathlib import Path
 
+import numpy as np
 from ruamel.yaml import YAML
 
 from intphys.config import SCENES
@@ -14,7 +15,9 @@ from intphys.io.stores import open_store
 from .conftest import REPO, dvc
 
 # the stages that exist so far, in pipeline order
-STAGES = ["simulate", "render", "train_perception", "extract_points", "train_dynamics"]
+STAGES = ["simulate", "render", "train_perception", "extract_points", "train_dynamics", "train_baselines"]
+# single stages: their script
+SINGLE = {"train_dynamics_ablation": "train_dynamics", "wide_pusher": "wide_pusher", "evaluate": "evaluate"}
 
 
 def intphys_imports(path: Path, seen: set[Path] | None = None) -> set[Path]:
@@ -47,6 +50,12 @@ def test_stage_deps_cover_their_imports():
         assert script in deps
         for f in intphys_imports(script):
             assert any(f == d or d in f.parents for d in deps), f"{stage}: deps miss {f.relative_to(REPO)}"
+    for stage, name in SINGLE.items():
+        deps = [REPO / d for d in dvc["stages"][stage]["deps"]]
+        script = REPO / "stages" / f"{name}.py"
+        assert script in deps
+        for f in intphys_imports(script):
+            assert any(f == d or d in f.parents for d in deps), f"{stage}: deps miss {f.relative_to(REPO)}"
 
 
 def test_tiny_pipeline_reproduces_every_stage(tiny_repo):
@@ -67,13 +76,81 @@ def test_tiny_pipeline_reproduces_every_stage(tiny_repo):
         assert (tiny_repo / "dvclive" / "perception" / scene / "plots" / "metrics" / "train" / "loss.tsv").exists()
         check_points_contract(tiny_repo, scene)
         check_dynamics_outputs(tiny_repo, scene)
+        check_baselines_outputs(tiny_repo, scene)
+    check_evaluate_outputs(tiny_repo)
     lock = YAML(typ="safe").load((tiny_repo / "dvc.lock").read_text())
-    assert {f"{stage}@{s}" for stage in STAGES for s in SCENES} <= set(lock["stages"])
+    assert {f"{stage}@{s}" for stage in STAGES for s in SCENES} | set(SINGLE) <= set(lock["stages"])
+
+
+def check_baselines_outputs(repo: Path, scene: str) -> None:
+    import math
+
+    m = json.loads((repo / "metrics" / "baselines" / f"{scene}.json").read_text())
+    for model in ("nerfdy", "ae"):
+        assert m[model]["train"]["steps"] > 0
+        assert (repo / "models" / "baselines" / scene / f"{model}.pt").stat().st_size > 0
+        assert (repo / "dvclive" / "baselines" / scene / model / "plots" / "metrics" / "train" / "rgb.tsv").exists()
+        for split in ("ind", "ood"):
+            assert math.isfinite(m[model][split]["mse"]) and -1 <= m[model][split]["ssim"] <= 1
+    for split in ("ind", "ood"):
+        v = m["nerfdy"][split]["rollout"]["nerfdy"]["truth"]["chamfer_mean"]
+        assert v is None or (math.isfinite(v) and v >= 0)
+        rows = (repo / "plots" / "baselines" / scene / f"chamfer_{split}.csv").read_text().splitlines()
+        assert rows[0] == "step,nerfdy_extracted,nerfdy_truth" and len(rows) > 1
+    rollouts = open_store(repo / "data" / "baselines" / f"{scene}.zarr", scene)
+    ours = open_store(repo / "data" / "rollouts" / f"{scene}.zarr", scene)
+    assert sorted(rollouts["trajectories"].group_keys()) == sorted(ours["trajectories"].group_keys())
+    for tid in rollouts["trajectories"].group_keys():  # the same start as ours
+        assert rollouts[f"trajectories/{tid}"].attrs["start"] == ours[f"trajectories/{tid}"].attrs["start"]
+    assert (repo / "plots" / "baselines" / scene / "reconstruction.png").stat().st_size > 0
+
+
+def check_evaluate_outputs(repo: Path) -> None:
+    """Every table and figure exists, the numbers are finite (or absent), and the report's
+    Table 1 is the metrics files' values."""
+    import math
+    import re
+
+    ev = json.loads((repo / "metrics" / "evaluate.json").read_text())
+    report = (repo / "reports" / "results.md").read_text()
+    assert "scale **tiny**" in report
+    for scene in SCENES:
+        perc = json.loads((repo / "metrics" / "perception" / f"{scene}.json").read_text())
+        base = json.loads((repo / "metrics" / "baselines" / f"{scene}.json").read_text())
+        for split in ("ind", "ood"):
+            cell = ev["table1"][scene][split]
+            assert cell["ours"]["mse"] == perc[split]["mse"] and cell["nerfdy"]["ssim"] == base["nerfdy"][split]["ssim"]
+            assert cell["ae"]["mse"] == base["ae"][split]["mse"]
+            for model in ("ours", "nerfdy", "ae"):
+                assert math.isfinite(cell[model]["mse"]) and math.isfinite(cell[model]["ssim"])
+    rows = {}
+    for line in report.splitlines():
+        m = re.match(r"\| (MSE|SSIM) \| (AE|NeRF-dy|Ours) \| (.*) \|$", line)
+        if m:
+            rows[(m[1], m[2])] = [float(v.strip("* ")) for v in m[3].split("|")]
+    keys = {"AE": "ae", "NeRF-dy": "nerfdy", "Ours": "ours"}
+    for (metric, model), values in rows.items():
+        want = [ev["table1"][s][x][keys[model]][metric.lower()] for s in SCENES for x in ("ind", "ood")]
+        np.testing.assert_allclose(values, want, rtol=0, atol=0.051 if metric == "MSE" else 5e-4)
+    assert len(rows) == 6
+    for v in ev["rollout"].values():
+        for cell in v.values():
+            for pred in cell.values():
+                assert pred["truth"] is None or math.isfinite(pred["truth"])
+    figures = repo / "reports" / "figures"
+    for name in [f"chamfer_{s}.png" for s in SCENES] + ["ablation_spacing_GranularPush.png", "wide_pusher.png"]:
+        assert (figures / name).stat().st_size > 0
+        assert f"figures/{name}" in report
+    for s in SCENES:
+        assert (figures / f"compare_{s}_ind.gif").stat().st_size > 0
+    wide = json.loads((repo / "metrics" / "wide_pusher.json").read_text())
+    assert set(wide) == {"w1", "w2", "w5"} and wide["w5"]["pusher_width"] == 5 * wide["w1"]["pusher_width"]
+    abl = json.loads((repo / "metrics" / "ablation" / "GranularPush_no_spacing.json").read_text())
+    assert abl["train"]["steps"] == json.loads((repo / "metrics" / "dynamics" / "GranularPush.json").read_text())[
+        "train"]["steps"]
 
 
 def check_points_contract(repo: Path, scene: str) -> None:
-    import numpy as np
-
     from intphys.config import load_params
     from intphys.labels import CUBE0, FLUID, GRANULAR
     from intphys.points.store import read_points
@@ -106,8 +183,6 @@ def check_points_contract(repo: Path, scene: str) -> None:
 
 def check_dynamics_outputs(repo: Path, scene: str) -> None:
     import math
-
-    import numpy as np
 
     from intphys.points.store import read_points
 

@@ -24,6 +24,18 @@ def taichi_cpu():
     init_taichi("cpu", 1)
 
 
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """A test that sets torch's thread count does not leak it into the next (a leaked
+    1-thread setting once flipped another test's overfit margin)."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch else None
+    yield
+    torch = sys.modules.get("torch")
+    if torch is not None and before is not None:
+        torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def params() -> Params:
     """The shipped params at the tiny scale."""

@@ -214,7 +214,8 @@ def small_params(params, **size):
 
 def test_tiny_overfit_halves_the_loss(params, tmp_path):
     ep = toy_episode(frames=6, resample=False)
-    p = small_params(params, epochs={s: 60 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+    # 150 epochs, not fewer: at 60 the ratio sat near 0.5 and the outcome hung on the thread count.
+    p = small_params(params, epochs={s: 150 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
                      learning_rate=3e-3, batch_size=4, val_every=1000, checkpoint_every=1000)  # fmt: skip
     tr = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "d.pt")
     before = tr.validate()

@@ -234,14 +234,15 @@ dynamics:
     FluidCubeShake: {tiny: 0.1, default: 0.08, paper: 0.08}
     GranularPush: {tiny: 0.1, default: 0.08, paper: 0.08}
   spacing_weight: 10.0              # sigma (paper: 10)
+  shape_spacing: {tiny: 0.1, default: 0.1, paper: 0.0}   # shapes' points in the graph, one per cell (0: all; README)
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:
     tiny: {epochs: {FluidPour: 2, FluidCubeShake: 2, GranularPush: 2}, batch_size: 2, learning_rate: 1.0e-3,
            window_stride: 1, val_every: 10, checkpoint_every: 10,
            val_trajectories_per_setting: 0}   # tiny: one training trajectory per setting
-    default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 10}, batch_size: 4, learning_rate: 5.0e-4,
-              window_stride: 1, val_every: 50, checkpoint_every: 50,
+    default: {epochs: {FluidPour: 4, FluidCubeShake: 6, GranularPush: 10}, batch_size: 4, learning_rate: 5.0e-4,
+              window_stride: 1, val_every: 250, checkpoint_every: 50,
               val_trajectories_per_setting: 1}
     paper: {epochs: {FluidPour: 20, FluidCubeShake: 30, GranularPush: 40}, batch_size: 4, learning_rate: 1.0e-4,
             window_stride: 1, val_every: 2000, checkpoint_every: 2000,

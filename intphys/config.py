@@ -663,6 +663,8 @@ class DynamicsParams:
     """Neighbour radius delta (paper: 0.2, 0.15, 0.15, for 20-30 neighbours)."""
     spacing_d_min: dict[SceneName, dict[ScaleName, float]]
     """d_min of the spacing loss (paper: 0.08)."""
+    shape_spacing: dict[ScaleName, float]
+    """The shapes' points enter the graph thinned to one per cell of this side (0: all)."""
     spacing_weight: float
     """sigma of the spacing loss (paper: 10); 0 turns it off (the ablation)."""
     lr_factor: float
@@ -682,6 +684,11 @@ class DynamicsParams:
             raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
         scales = typing.get_args(ScaleName)
         _require(self.sizes, scales, f"{key}.sizes")
+        _require(self.shape_spacing, scales, f"{key}.shape_spacing")
+        for scale in scales:
+            if self.shape_spacing[scale] < 0:
+                got = self.shape_spacing[scale]
+                raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         for name in ("radius", "spacing_d_min"):
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")

@@ -488,6 +488,7 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             [0.0, 200.0],
             "scenes.FluidPour.actions.tilt_deg: expected a range within [0, 180], got [0.0, 200.0]",
         ),
+        ("dynamics.shape_spacing.default", -0.1, "dynamics.shape_spacing.default: expected a number >= 0, got -0.1"),
         (
             "scenes.FluidCubeShake.actions.segment_s",
             [0.8, 0.35],

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from intphys.dynamics.data import Episode, displacement_history, tracked_particles
+from intphys.dynamics.data import Episode, displacement_history, thin_shape_points, tracked_particles
 from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
 from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
@@ -193,6 +193,36 @@ def test_losses_and_gradients_are_finite():
     loss["total"].backward()
     assert all(torch.isfinite(v) for v in loss.values())
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_thin_shape_points_keeps_the_point_nearest_each_cells_centre_per_shape():
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0, 1, (400, 3))
+    index = rng.integers(0, 2, 400)
+    rows = thin_shape_points(pos, index, 0.25)
+    # naive: per (shape, cell) the point nearest the centre
+    best: dict[tuple, tuple[float, int]] = {}
+    for i, (x, k) in enumerate(zip(pos, index, strict=True)):
+        cell = tuple(np.floor(x / 0.25).astype(int))
+        d = float(np.linalg.norm(x - (np.array(cell) + 0.5) * 0.25))
+        if (k, *cell) not in best or d < best[(k, *cell)][0]:
+            best[(k, *cell)] = (d, i)
+    assert rows.tolist() == sorted(i for _, i in best.values())
+    assert len(rows) <= 2 * 4**3
+    np.testing.assert_array_equal(thin_shape_points(pos, index, 0.0), np.arange(400))
+
+
+def test_graph_shapes_are_thinned_rows_of_every_frame():
+    ep = toy_episode()
+    ep.shape_index = np.zeros(ep.shapes.shape[1], np.int64)
+    thin = ep.graph_shapes(0.5)
+    assert 0 < thin.shape[1] < ep.shapes.shape[1]
+    rows = thin_shape_points(ep.shapes[0], ep.shape_index, 0.5)
+    np.testing.assert_array_equal(thin, ep.shapes[:, rows])
+    spos, shist, snext = ep.shape_state(3, 2, 0.5)
+    np.testing.assert_array_equal(spos, ep.shapes[3, rows])
+    np.testing.assert_allclose(snext, ep.shapes[4, rows] - ep.shapes[3, rows])
+    assert ep.graph_shapes(0.0) is ep.shapes
 
 
 def test_displacement_history_is_newest_first_and_zero_before_the_start():

@@ -4,7 +4,7 @@ simulator's particles."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import zarr
@@ -31,16 +31,29 @@ class Episode:
     track: np.ndarray | None = None
     """(F, P, 3) when ``frames`` are tracked particles (the same rows in every frame):
     the correspondence upper bound; None in the paper's setting."""
+    shape_index: np.ndarray | None = None
+    """(M,) which shape each of ``shapes``' points lies on; None: one shape."""
+    _thinned: dict[float, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def length(self) -> int:
         return len(self.frames)
 
-    def shape_state(self, t: int, history: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The shapes' points at t (M, 3), their past displacements (M, H, 3), newest
-        first (zero before the first frame: the scene starts at rest), and the known
-        displacement to t + 1 (M, 3)."""
-        return self.shapes[t], displacement_history(self.shapes, t, history), next_displacement(self.shapes, t)
+    def graph_shapes(self, spacing: float) -> np.ndarray:
+        """(F, M', 3) the shapes' points the graph uses at ``spacing`` (all when <= 0)."""
+        if spacing <= 0:
+            return self.shapes
+        if spacing not in self._thinned:
+            rows = thin_shape_points(self.shapes[0], self.shape_index, spacing)
+            self._thinned[spacing] = np.ascontiguousarray(self.shapes[:, rows])
+        return self._thinned[spacing]
+
+    def shape_state(self, t: int, history: int, spacing: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The graph's shape points at t (M, 3) (thinned to ``spacing``), their past
+        displacements (M, H, 3), newest first (zero before the first frame: the scene
+        starts at rest), and the known displacement to t + 1 (M, 3)."""
+        track = self.graph_shapes(spacing)
+        return track[t], displacement_history(track, t, history), next_displacement(track, t)
 
     def point_history(self, t: int, history: int) -> np.ndarray:
         """(P, H, 3) past displacements of frame t's points: zero without correspondence
@@ -48,6 +61,27 @@ class Episode:
         if self.track is None:
             return np.zeros((len(self.frames[t][0]), history, 3), np.float32)
         return displacement_history(self.track, t, history)
+
+
+def thin_shape_points(pos: np.ndarray, shape_index: np.ndarray | None, spacing: float) -> np.ndarray:
+    """Sorted rows of ``pos`` (M, 3) keeping, per shape and per cubic cell of side
+    ``spacing``, the point nearest the cell's centre; every row when ``spacing`` <= 0.
+    The shapes are sampled far more densely (0.03) than the extracted points lie
+    (about 0.13), and their points only send messages: a sender per cell carries the
+    same motion at a tenth of the edges. Shapes move rigidly, so rows chosen on the
+    first frame stay evenly spaced."""
+    rows = np.arange(len(pos))
+    if spacing <= 0 or len(pos) == 0:
+        return rows
+    shape = np.zeros(len(pos), np.int64) if shape_index is None else np.asarray(shape_index, np.int64)
+    cell = np.floor(pos / spacing).astype(np.int64)
+    off = np.linalg.norm(pos - (cell + 0.5) * spacing, axis=1)
+    # group by (shape, cell), nearest the centre first, ties by row: the first of each group
+    order = np.lexsort((rows, off, cell[:, 2], cell[:, 1], cell[:, 0], shape))
+    key = np.column_stack([shape, cell])[order]
+    first = np.ones(len(order), bool)
+    first[1:] = (key[1:] != key[:-1]).any(1)
+    return np.sort(order[first])
 
 
 def displacement_history(track: np.ndarray, t: int, history: int) -> np.ndarray:
@@ -73,7 +107,8 @@ def load_episodes(points: zarr.Group, sim: zarr.Group, ids: list[str] | None = N
     out = []
     for tid in ids if ids is not None else trajectory_ids(sim):
         s = sim[f"trajectories/{tid}"]
-        ep = Episode(tid, s.attrs["setting"], s.attrs["split"], read_points(points, tid), s["shapes/position"][...])
+        ep = Episode(tid, s.attrs["setting"], s.attrs["split"], read_points(points, tid), s["shapes/position"][...],
+                     shape_index=s["shapes/shape_index"][...])  # fmt: skip
         if truth:
             ep.truth = s["particles/position"][...]
             ep.truth_labels = true_labels(s["particles/material"][...], s["particles/instance"][...])
@@ -97,4 +132,5 @@ def tracked_particles(ep: Episode, min_points: int) -> Episode:
     labels = ep.truth_labels[rows_a]
     track = np.ascontiguousarray(ep.truth[:, rows_a])
     frames = [(track[f], labels) for f in range(len(track))]
-    return Episode(ep.traj_id, ep.setting, ep.split, frames, ep.shapes, ep.truth, ep.truth_labels, track=track)
+    return Episode(ep.traj_id, ep.setting, ep.split, frames, ep.shapes, ep.truth, ep.truth_labels, track=track,
+                   shape_index=ep.shape_index)  # fmt: skip

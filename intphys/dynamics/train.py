@@ -56,13 +56,14 @@ class StepSettings:
     spacing_weight: float
     rollout_steps: int
     supervision: str
+    shape_spacing: float = 0.0
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
     d = p.dynamics
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
-                        d.supervision)  # fmt: skip
+                        d.supervision, d.shape_spacing[p.scale])  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
@@ -72,6 +73,7 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
+    d["shape_spacing"] = d["shape_spacing"][p.scale]
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
@@ -118,7 +120,7 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
     """Each state moved one frame, from time t to t + 1, in one batched graph."""
     graphs = []
     for s, ep, t in zip(states, episodes, times, strict=True):
-        spos, shist, snext = ep.shape_state(t, st.history)
+        spos, shist, snext = ep.shape_state(t, st.history, st.shape_spacing)
         graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius))
     batch, slices = batch_graphs(graphs)
     disp = model(batch)

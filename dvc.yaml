@@ -143,6 +143,7 @@ stages:
         --plots plots/dynamics/${item} --live dvclive/dynamics/${item}
       deps:
         - stages/train_dynamics.py
+        - intphys/runtime.py
         - intphys/__init__.py
         - intphys/cli.py
         - intphys/config.py
@@ -189,6 +190,7 @@ stages:
       --live dvclive/ablation/GranularPush_no_spacing
     deps:
       - stages/train_dynamics.py
+      - intphys/runtime.py
       - intphys/__init__.py
       - intphys/cli.py
       - intphys/config.py
@@ -234,6 +236,7 @@ stages:
       --out data/wide_pusher --metrics metrics/wide_pusher.json --plots plots/wide_pusher
     deps:
       - stages/wide_pusher.py
+      - intphys/runtime.py
       - intphys/__init__.py
       - intphys/cli.py
       - intphys/config.py

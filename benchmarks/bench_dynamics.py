@@ -1,8 +1,10 @@
 """Dynamics speed: one rollout step (graph building with a KD-tree, then the network,
 rigid constraint included) for graphs of 300 and 700 object nodes with about 25
-neighbours each, at the default model size (150 hidden, L from params), no autograd.
+neighbours each, at the default model size (150 hidden, L from params), no autograd,
+with the allocator tuned as the dynamics stages tune it (``--default-allocator``: glibc's
+defaults, to measure what the tuning is worth).
 
-    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30]
+    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator]
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from intphys.config import load_params  # noqa: E402
 from intphys.dynamics.graph import build_graph  # noqa: E402
 from intphys.dynamics.model import DynamicsNet  # noqa: E402
 from intphys.labels import CUBE0, FLUID  # noqa: E402
+from intphys.runtime import tune_allocator  # noqa: E402
 
 
 def scene(nodes: int, neighbours: float, radius: float, history: int, rng: np.random.Generator):
@@ -43,15 +46,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    tuned = not args.default_allocator and tune_allocator()
     p = load_params(ROOT / "params.yaml")
     d = p.dynamics
     torch.manual_seed(0)
     radius = 0.15
     model = DynamicsNet(d.history, d.hidden, d.propagation_steps, 0.03, radius).eval()
     rng = np.random.default_rng(0)
-    print(f"hidden {d.hidden}, L = {d.propagation_steps}, history {d.history}, {args.threads} threads")
+    print(f"hidden {d.hidden}, L = {d.propagation_steps}, history {d.history}, {args.threads} threads, "
+          f"allocator {'tuned' if tuned else 'glibc defaults'}")
     print("nodes | edges (object + shape) | neighbours | graph ms | network ms | step ms | target")
     for nodes, target in ((300, 20.0), (700, 50.0)):
         # 33 in the bulk gives about 25 on average, the box faces having fewer

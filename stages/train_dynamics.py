@@ -28,6 +28,7 @@ from intphys.io.stores import atomic_store  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
+from intphys.runtime import tune_allocator  # noqa: E402
 
 log = logging.getLogger("train_dynamics")
 
@@ -62,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     device = "cuda" if dp.device == "cuda" or (dp.device == "auto" and torch.cuda.is_available()) else "cpu"
     torch.set_num_threads(dp.threads)
+    tune_allocator()  # the per-edge tensors' page faults (intphys/runtime.py)
     split = {tid: sim[f"trajectories/{tid}"].attrs["split"] for tid in ids}
     tests = {"ind": [t for t in ids if split[t] == "test"], "ood": [t for t in ids if split[t] == "extrapolate"]}
     if dp.preview.trajectory >= len(tests["ind"]):

@@ -29,6 +29,7 @@ from intphys.points.run import CheckpointError, extract_settings, extract_trajec
 from intphys.points.store import open_points, write_points_trajectory  # noqa: E402
 from intphys.render.run import make_renderer, render_trajectory, scene_cameras, set_rasteriser_threads  # noqa: E402
 from intphys.render.store import open_render, write_cameras, write_render_trajectory  # noqa: E402
+from intphys.runtime import tune_allocator  # noqa: E402
 from intphys.sim.run import init_taichi, make_solver, plan_trajectories, simulate_trajectory  # noqa: E402
 from intphys.sim.store import write_trajectory  # noqa: E402
 
@@ -88,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     interrupt_on_sigterm()
     torch.set_num_threads(p.points.threads_per_worker * p.points.workers)
+    tune_allocator()  # the per-edge tensors' page faults (intphys/runtime.py)
     init_taichi(p.simulate.arch, p.simulate.threads_per_worker * p.simulate.workers)
     set_rasteriser_threads(p.render.threads_per_worker)
     st, ex = step_settings(p, SCENE), extract_settings(p, SCENE)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import platform
+import sys
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow
 from intphys.dynamics.train import StepSettings, Trainer, TrainingError, windows_loss
 from intphys.labels import CUBE0, FLUID
 from intphys.metrics.pointsets import chamfer, chamfer_naive, chamfer_np, spacing_loss, spacing_loss_naive
+from intphys.runtime import tune_allocator
 
 ST = StepSettings(history=2, radius=0.35, d_min=0.08, spacing_weight=10.0, rollout_steps=2, supervision="points")
 
@@ -112,6 +115,26 @@ def test_normaliser_round_trips():
 def test_aggregate_equals_naive():
     m, r = torch.randn(50, 4), torch.randint(0, 9, (50,))
     torch.testing.assert_close(aggregate(m, r, 10), aggregate_naive(m, r, 10))
+
+
+def test_forward_equals_algorithm_1_written_out_values_and_gradients():
+    m = net(3)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # else an untrained model predicts zeros
+    g = graph_of(toy_episode(seed=3), 2)
+    pos = g.pos.clone().requires_grad_(True)
+    g = dataclasses.replace(g, pos=pos)
+    fast, naive = m(g), m.forward_naive(g)
+    torch.testing.assert_close(fast, naive, rtol=1e-5, atol=1e-6)
+    assert fast[: g.objects].abs().max() > 1e-4  # the objects do move
+    with torch.no_grad():  # the rollouts' path gathers differently, to the same values
+        assert torch.equal(m(g), fast.detach())
+    grads = [torch.autograd.grad(out.square().sum(), [pos, *m.parameters()]) for out in (fast, naive)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_tune_allocator_takes_effect_on_glibc():
+    assert tune_allocator() == (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc")
 
 
 def test_translation_invariance():

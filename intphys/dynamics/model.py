@@ -9,7 +9,10 @@ receiver, so it is permutation equivariant.
 Each layer that sees both ends of an edge is split into a receiver part, a sender part
 and an edge part: the node parts are computed once per node and gathered, which removes
 most of the per-edge work (an edge costs one gather-add instead of a matrix product of
-its concatenated inputs).
+its concatenated inputs). The per-edge tensors are then updated in place (``add_``,
+``addmm_``, ``relu_``): on the CPU each fresh (E, 150) tensor costs a pass of page faults,
+as much as the product itself. ``forward_naive`` is Algorithm 1 written out with the
+concatenations, the reference the tests hold ``forward`` to.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ def mlp(sizes: list[int], last_relu: bool) -> nn.Sequential:
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or last_relu:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # on a Linear's fresh output: autograd keeps what it needs
     return nn.Sequential(*layers)
 
 
@@ -64,11 +67,20 @@ class SplitLinear(nn.Module):
 
     def forward(self, nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor,
                 edges: torch.Tensor | None) -> torch.Tensor:  # fmt: skip
-        # index_select: its backward (index_add_) is deterministic on the CPU, plain indexing's is not
-        out = self.receiver(nodes).index_select(0, rec) + self.sender(nodes).index_select(0, snd)
+        r, s = self.receiver(nodes), self.sender(nodes)
+        if torch.is_grad_enabled():
+            # index_select: its backward (index_add_) is deterministic on the CPU, plain indexing's is not
+            out = r.index_select(0, rec).add_(s.index_select(0, snd))
+        else:  # rollouts: both gathers and their sum in one pass, the same values (tests)
+            out = nn.functional.embedding_bag(torch.stack([rec, snd + len(nodes)], 1), torch.cat([r, s]), mode="sum")
         if self.edge is not None and edges is not None:
-            out = out + self.edge(edges)
+            out = out.addmm_(edges, self.edge.weight.T)
         return out
+
+    def full(self, concatenated: torch.Tensor) -> torch.Tensor:
+        """The same layer on [a_r, a_s, e] concatenated per edge (the reference)."""
+        parts = [self.receiver.weight, self.sender.weight] + ([self.edge.weight] if self.edge is not None else [])
+        return nn.functional.linear(concatenated, torch.cat(parts, 1), self.receiver.bias)
 
 
 def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
@@ -127,12 +139,28 @@ class DynamicsNet(nn.Module):
         one, rigid bodies an exact rigid motion."""
         v, e = self.node_features(g), self.edge_features(g)
         rec, snd, n = g.receivers, g.senders, g.nodes
-        g_e = self.edge_rest(torch.relu(self.edge_in(v, rec, snd, e)))
+        g_e = self.edge_rest(self.edge_in(v, rec, snd, e).relu_())
         h = self.node_rest(torch.relu(self.node_in(torch.cat([v, aggregate(g_e, rec, n)], 1))))
         g_l = g_e
         for _ in range(self.steps):
-            g_l = torch.relu(self.prop_edge(h, rec, snd, None) + self.prop_edge_self(g_l))
+            g_l = self.prop_edge(h, rec, snd, None).addmm_(g_l, self.prop_edge_self.weight.T).relu_()
             h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
+        return self._predict(g, h)
+
+    def forward_naive(self, g: Graph) -> torch.Tensor:
+        """``forward`` as Algorithm 1 reads: every edge layer on its concatenated inputs,
+        messages summed by a loop over the receivers. Slow; for the tests."""
+        v, e = self.node_features(g), self.edge_features(g)
+        rec, snd, n = g.receivers, g.senders, g.nodes
+        g_e = self.edge_rest(torch.relu(self.edge_in.full(torch.cat([v[rec], v[snd], e], 1))))
+        h = self.node_rest(torch.relu(self.node_in(torch.cat([v, aggregate_naive(g_e, rec, n)], 1))))
+        g_l = g_e
+        for _ in range(self.steps):
+            g_l = torch.relu(self.prop_edge.full(torch.cat([h[rec], h[snd]], 1)) + self.prop_edge_self(g_l))
+            h = torch.relu(self.prop_node(torch.cat([h, aggregate_naive(g_l, rec, n)], 1))) + h
+        return self._predict(g, h)
+
+    def _predict(self, g: Graph, h: torch.Tensor) -> torch.Tensor:
         disp = self.norm.displacement_inverse(self.predictor(h))
         shape = (g.cls == SHAPE_CLASS)[:, None]
         disp = torch.where(shape, g.next_disp, disp)

@@ -1,15 +1,21 @@
 """Dynamics speed: one rollout step (graph building with a KD-tree, then the network,
 rigid constraint included) for graphs of 300 and 700 object nodes with about 25
 neighbours each, at the default model size (150 hidden, L from params), no autograd,
+beside the floor that the per-edge products alone set on this machine (2 + L products of
+(E, 150) by (150, 150), at the best rate of that product measured in the same run),
 with the allocator tuned as the dynamics stages tune it (``--default-allocator``: glibc's
 defaults, to measure what the tuning is worth).
 
-    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator]
+With ``--train``, also a training step on the same graphs (forward, backward of a squared
+sum of the prediction, Adam), which the stages' wall time is mostly made of.
+
+    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import sys
 import time
@@ -42,11 +48,39 @@ def scene(nodes: int, neighbours: float, radius: float, history: int, rng: np.ra
     return pts, labels, floor, hist, nxt
 
 
+def edge_products(edges: int, hidden: int, steps: int, repeats: int = 10) -> float:
+    """Seconds for Q_e's two last layers and P_e's g^{l-1} term: what no split removes."""
+    x, w, out = torch.randn(edges, hidden), torch.randn(hidden, hidden), torch.empty(edges, hidden)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(x, w, out=out)
+        best = min(best, time.perf_counter() - t0)
+    return (2 + steps) * best
+
+
+def train_step(model: DynamicsNet, g, repeats: int) -> float:
+    """Median seconds of forward, backward and an Adam step (on a copy of the model)."""
+    m = copy.deepcopy(model).train()
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # zero-initialised: no gradient would reach below it
+    opt = torch.optim.Adam(m.parameters(), 1e-4)
+    times = []
+    for r in range(repeats + 3):
+        t0 = time.perf_counter()
+        opt.zero_grad()
+        m(g).square().sum().backward()
+        opt.step()
+        if r >= 3:
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
+    ap.add_argument("--train", action="store_true", help="also time a training step on the same graphs")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
@@ -58,7 +92,8 @@ def main() -> None:
     rng = np.random.default_rng(0)
     print(f"hidden {d.hidden}, L = {d.propagation_steps}, history {d.history}, {args.threads} threads, "
           f"allocator {'tuned' if tuned else 'glibc defaults'}")
-    print("nodes | edges (object + shape) | neighbours | graph ms | network ms | step ms | target")
+    print("nodes | edges (object + shape) | neighbours | graph ms | network ms | step ms | per-edge products ms "
+          "| target")
     for nodes, target in ((300, 20.0), (700, 50.0)):
         # 33 in the bulk gives about 25 on average, the box faces having fewer
         pts, labels, floor, hist, nxt = scene(nodes, 33.0, radius, d.history, rng)
@@ -79,7 +114,10 @@ def main() -> None:
         obj = int((g.senders < nodes).sum())  # object-object edges (shapes only send)
         nb = obj / nodes
         print(f"{nodes} | {len(g.receivers)} | {nb:.1f} | {1e3 * statistics.median(graph_t):.1f} | "
-              f"{1e3 * statistics.median(net_t):.1f} | {1e3 * statistics.median(step_t):.1f} | <= {target:.0f} ms")
+              f"{1e3 * statistics.median(net_t):.1f} | {1e3 * statistics.median(step_t):.1f} | "
+              f"{1e3 * edge_products(len(g.receivers), d.hidden, d.propagation_steps):.1f} | <= {target:.0f} ms")
+        if args.train:
+            print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
 
 
 if __name__ == "__main__":

@@ -659,6 +659,9 @@ class DynamicsParams:
     """L of Algorithm 1."""
     rollout_steps: int
     """Steps of a training rollout, each prediction fed back in (paper: 2)."""
+    rotation_augment: bool
+    """Turn each training window by a random angle about the vertical axis (gravity is
+    along -z, so the turned window is as physical); the model sees no absolute direction."""
     radius: dict[SceneName, dict[ScaleName, float]]
     """Neighbour radius delta (paper: 0.2, 0.15, 0.15, for 20-30 neighbours)."""
     spacing_d_min: dict[SceneName, dict[ScaleName, float]]

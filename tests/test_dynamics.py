@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from intphys.dynamics.data import Episode, displacement_history, thin_shape_points, tracked_particles
+from intphys.dynamics.data import (
+    Episode,
+    displacement_history,
+    rotate_episode,
+    rotation_z,
+    thin_shape_points,
+    tracked_particles,
+)
 from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
 from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
@@ -248,6 +255,48 @@ def test_graph_shapes_are_thinned_rows_of_every_frame():
     assert ep.graph_shapes(0.0) is ep.shapes
 
 
+def test_rotate_episode_round_trips_keeps_the_thinned_rows_and_the_graph():
+    ep = toy_episode()
+    ep.shape_index = np.zeros(ep.shapes.shape[1], np.int64)
+    turned = rotate_episode(ep, rotation_z(0.7), 0.5)
+    back = rotate_episode(turned, rotation_z(-0.7), 0.5)
+    for (a, la), (b, lb) in zip(ep.frames, back.frames, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-6)
+        np.testing.assert_array_equal(la, lb)
+    np.testing.assert_allclose(back.shapes, ep.shapes, atol=1e-6)
+    np.testing.assert_allclose(back.graph_shapes(0.5), ep.graph_shapes(0.5), atol=1e-6)
+    # the turned episode keeps the unturned thinning's rows, turned
+    np.testing.assert_allclose(turned.graph_shapes(0.5), ep.graph_shapes(0.5) @ rotation_z(0.7).T, atol=1e-6)
+    # a quarter turn swaps x and y exactly; z (gravity) is untouched
+    q = rotate_episode(ep, rotation_z(math.pi / 2), 0.0)
+    np.testing.assert_allclose(q.frames[2][0], ep.frames[2][0][:, [1, 0, 2]] * [-1, 1, 1], atol=1e-6)
+    # distances are kept, so the radius graph is the same
+    g0, g1 = graph_of(ep, 3), graph_of(q, 3)
+
+    def edges(g):
+        return set(zip(g.receivers.tolist(), g.senders.tolist(), strict=True))
+
+    assert edges(g0) == edges(g1)
+
+
+def test_rotation_augment_draws_turns_per_window_from_seed_and_epoch(params, tmp_path):
+    ep = toy_episode(frames=6)
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    a = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "a.pt")
+    b = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "b.pt")
+    np.testing.assert_array_equal(a.epoch_angles(3), b.epoch_angles(3))
+    assert not np.allclose(a.epoch_angles(0), a.epoch_angles(1))
+    assert len(np.unique(a.epoch_angles(0))) == len(a.windows)
+    # the untrained model is "nothing moves", whose Chamfer no turn changes; its gradient
+    # does turn with the windows, so the first step leaves other weights than unturned
+    off = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                       rotation_augment=False)  # fmt: skip
+    c = Trainer(off, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt")
+    assert a.train_step()["chamfer"] == pytest.approx(c.train_step()["chamfer"], rel=1e-5)
+    moved = [not torch.equal(x, y) for x, y in zip(a.model.parameters(), c.model.parameters(), strict=True)]
+    assert any(moved)
+
+
 def test_displacement_history_is_newest_first_and_zero_before_the_start():
     track = np.arange(5, dtype=np.float32)[:, None, None] * np.ones((1, 2, 3), np.float32) ** 2
     h = displacement_history(track.cumsum(0), 2, 3)
@@ -255,8 +304,10 @@ def test_displacement_history_is_newest_first_and_zero_before_the_start():
 
 
 # --- training -------------------------------------------------------------------------
-def small_params(params, **size):
+def small_params(params, rotation_augment: bool | None = None, **size):
     d = params.dynamics
+    if rotation_augment is not None:
+        d = dataclasses.replace(d, rotation_augment=rotation_augment)
     sizes = dict(d.sizes)
     sizes["tiny"] = dataclasses.replace(sizes["tiny"], **size)
     radius = {s: {**d.radius[s], "tiny": 0.35} for s in d.radius}
@@ -268,8 +319,10 @@ def small_params(params, **size):
 def test_tiny_overfit_halves_the_loss(params, tmp_path):
     ep = toy_episode(frames=6, resample=False)
     # 150 epochs, not fewer: at 60 the ratio sat near 0.5 and the outcome hung on the thread count.
+    # Without the turns: the toy box slides along x only, and validation is not turned.
     p = small_params(params, epochs={s: 150 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
-                     learning_rate=3e-3, batch_size=4, val_every=1000, checkpoint_every=1000)  # fmt: skip
+                     learning_rate=3e-3, batch_size=4, val_every=1000, checkpoint_every=1000,
+                     rotation_augment=False)  # fmt: skip
     tr = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "d.pt")
     before = tr.validate()
     tr.run()

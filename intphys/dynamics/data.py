@@ -63,6 +63,29 @@ class Episode:
         return displacement_history(self.track, t, history)
 
 
+def rotation_z(angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` (radians) about the vertical axis z."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], np.float32)
+
+
+def rotate_episode(ep: Episode, rot: np.ndarray, shape_spacing: float) -> Episode:
+    """The episode turned by ``rot`` about the vertical axis through the origin: every
+    point, shape point and track, with the shapes thinned on the unturned episode (the
+    thinning's cells are axis-aligned, so thinning after turning would pick other rows).
+    Gravity is along -z, so a turned episode is as physical as the original."""
+
+    def turn(a: np.ndarray) -> np.ndarray:
+        return (a @ rot.T).astype(a.dtype, copy=False)
+
+    out = Episode(ep.traj_id, ep.setting, ep.split, [(turn(pts), lab) for pts, lab in ep.frames], turn(ep.shapes),
+                  None if ep.truth is None else turn(ep.truth), ep.truth_labels,
+                  None if ep.track is None else turn(ep.track), ep.shape_index)  # fmt: skip
+    if shape_spacing > 0:
+        out._thinned[shape_spacing] = turn(ep.graph_shapes(shape_spacing))
+    return out
+
+
 def thin_shape_points(pos: np.ndarray, shape_index: np.ndarray | None, spacing: float) -> np.ndarray:
     """Sorted rows of ``pos`` (M, 3) keeping, per shape and per cubic cell of side
     ``spacing``, the point nearest the cell's centre; every row when ``spacing`` <= 0.

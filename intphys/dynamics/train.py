@@ -6,6 +6,9 @@ known states; each step's loss is the Chamfer distance per object between the pr
 points and that frame's extracted points, plus sigma times the spacing loss, and the
 steps' losses are summed (the paper's L_dy). With ``supervision: particles`` the points
 are tracked simulator particles with their own history and the loss is their MSE (DPI-Net).
+With ``rotation_augment`` each window is turned by its own random angle about the vertical
+axis (drawn from (seed, epoch)): the network sees only relative vectors, but nothing else
+makes it treat x and y alike, and a model trained unturned did not.
 
 The loop, checkpoint, resume and NaN guard follow train_perception's: one atomic file
 with config, step, model, optimiser, scheduler and RNG states; the window order of an
@@ -27,7 +30,7 @@ import numpy as np
 import torch
 
 from intphys.config import Params
-from intphys.dynamics.data import Episode
+from intphys.dynamics.data import Episode, rotate_episode, rotation_z
 from intphys.dynamics.graph import batch_graphs, build_graph
 from intphys.dynamics.model import DynamicsNet
 from intphys.metrics.pointsets import chamfer, spacing_loss
@@ -253,12 +256,25 @@ class Trainer:
         self.model.train()
         return total / len(self.val_windows)
 
+    def epoch_angles(self, epoch: int) -> np.ndarray:
+        """Each window's turn about the vertical axis in an epoch, from (seed, epoch) alone."""
+        rng = np.random.default_rng(np.random.SeedSequence([self.params.seed, 7373, epoch]))
+        return rng.uniform(0.0, 2.0 * math.pi, len(self.windows))
+
     def train_step(self) -> dict[str, float]:
         epoch, pos = divmod(self.step, self.steps_per_epoch)
         order = self.epoch_order(epoch)
         b = self.size.batch_size
-        batch = [self.windows[i] for i in order[pos * b:(pos + 1) * b]]
-        losses = windows_loss(self.model, self.train, batch, self.st, self.device)
+        rows = order[pos * b:(pos + 1) * b]
+        batch = [self.windows[i] for i in rows]
+        if self.params.dynamics.rotation_augment:  # each window its own turned copy of its episode
+            angles = self.epoch_angles(epoch)[rows]
+            episodes = [rotate_episode(self.train[i], rotation_z(a), self.st.shape_spacing)
+                        for (i, _), a in zip(batch, angles, strict=True)]  # fmt: skip
+            losses = windows_loss(self.model, episodes, [(k, t) for k, (_, t) in enumerate(batch)], self.st,
+                                  self.device)  # fmt: skip
+        else:
+            losses = windows_loss(self.model, self.train, batch, self.st, self.device)
         guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}

@@ -225,7 +225,10 @@ dynamics:
   hidden: 150                       # encoders, propagators, predictor (paper: 150)
   propagation_steps: 3              # L of Algorithm 1 (3 followed the shaken container better than 2, README)
   rollout_steps: 2                  # training rollouts, each prediction fed back (paper: 2)
-  rotation_augment: true            # each training window turned about the vertical axis (README)
+  rotation_augment:                 # each training window turned about the vertical axis; chosen per
+    FluidPour: false                #   scene by the validation Chamfer (README)
+    FluidCubeShake: true
+    GranularPush: true
   radius:                           # neighbour radius delta, for 20-30 neighbours (paper: 0.2, 0.15, 0.15)
     FluidPour: {tiny: 0.4, default: 0.2, paper: 0.2}
     FluidCubeShake: {tiny: 0.35, default: 0.22, paper: 0.15}

@@ -659,9 +659,9 @@ class DynamicsParams:
     """L of Algorithm 1."""
     rollout_steps: int
     """Steps of a training rollout, each prediction fed back in (paper: 2)."""
-    rotation_augment: bool
-    """Turn each training window by a random angle about the vertical axis (gravity is
-    along -z, so the turned window is as physical); the model sees no absolute direction."""
+    rotation_augment: dict[SceneName, bool]
+    """Per scene: turn each training window by a random angle about the vertical axis
+    (gravity is along -z, so the turned window is as physical)."""
     radius: dict[SceneName, dict[ScaleName, float]]
     """Neighbour radius delta (paper: 0.2, 0.15, 0.15, for 20-30 neighbours)."""
     spacing_d_min: dict[SceneName, dict[ScaleName, float]]
@@ -692,6 +692,7 @@ class DynamicsParams:
             if self.shape_spacing[scale] < 0:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
+        _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
         for name in ("radius", "spacing_d_min"):
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")

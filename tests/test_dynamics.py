@@ -307,7 +307,7 @@ def test_displacement_history_is_newest_first_and_zero_before_the_start():
 def small_params(params, rotation_augment: bool | None = None, **size):
     d = params.dynamics
     if rotation_augment is not None:
-        d = dataclasses.replace(d, rotation_augment=rotation_augment)
+        d = dataclasses.replace(d, rotation_augment={s: rotation_augment for s in d.rotation_augment})
     sizes = dict(d.sizes)
     sizes["tiny"] = dataclasses.replace(sizes["tiny"], **size)
     radius = {s: {**d.radius[s], "tiny": 0.35} for s in d.radius}

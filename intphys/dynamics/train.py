@@ -77,6 +77,7 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
     d["shape_spacing"] = d["shape_spacing"][p.scale]
+    d["rotation_augment"] = d["rotation_augment"][scene]
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
@@ -267,7 +268,7 @@ class Trainer:
         b = self.size.batch_size
         rows = order[pos * b:(pos + 1) * b]
         batch = [self.windows[i] for i in rows]
-        if self.params.dynamics.rotation_augment:  # each window its own turned copy of its episode
+        if self.params.dynamics.rotation_augment[self.scene]:  # each window its own turned copy of its episode
             angles = self.epoch_angles(epoch)[rows]
             episodes = [rotate_episode(self.train[i], rotation_z(a), self.st.shape_spacing)
                         for (i, _), a in zip(batch, angles, strict=True)]  # fmt: skip

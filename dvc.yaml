@@ -388,6 +388,7 @@ stages:
       - baselines.sizes
       - dynamics.sizes
       - dynamics.rollout_steps
+      - dynamics.rotation_augment
       - evaluate
     outs:
       - reports/results.md:

@@ -213,7 +213,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{bsize.nerf_blocks} blocks; the AE decodes whole target views), then {bsize.dynamics_steps} steps of the "
         f"latent dynamics ({bsize.dynamics_rollout_steps}-step rollouts); latent size {bsize.latent}.",
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
-        f"{p.dynamics.rollout_steps}-step training rollouts.",
+        f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
+        f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}.",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

@@ -355,6 +355,11 @@ def test_scale_with_no_settings(tmp_path):
             "scenes.FluidPour.actions.cup_x_cm: expected a list of 2 numbers, got -20.0",
         ),
         ("scales.tiny.settings", "Env1", "scales.tiny.settings: expected a list of one of"),
+        (
+            "dynamics.rotation_augment.FluidPour",
+            "no",
+            "dynamics.rotation_augment.FluidPour: expected true or false, got 'no'",
+        ),
     ],
 )
 def test_wrong_type(tmp_path, dotted, value, expected):
@@ -624,6 +629,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
             "scenes.FluidPour.settings.Env3.cup_size_xyz: missing (expected a list of 3 numbers)",
         ),
         ("scales.tiny.settings", "scales.tiny.settings: missing (expected a list of one of"),
+        ("dynamics.rotation_augment.GranularPush", "dynamics.rotation_augment.GranularPush: missing"),
     ],
 )
 def test_missing_key(tmp_path, dotted, expected):

@@ -293,8 +293,8 @@ def test_rotation_augment_draws_turns_per_window_from_seed_and_epoch(params, tmp
                        rotation_augment=False)  # fmt: skip
     c = Trainer(off, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt")
     assert a.train_step()["chamfer"] == pytest.approx(c.train_step()["chamfer"], rel=1e-5)
-    moved = [not torch.equal(x, y) for x, y in zip(a.model.parameters(), c.model.parameters(), strict=True)]
-    assert any(moved)
+    differ = [not torch.equal(x, y) for x, y in zip(a.model.parameters(), c.model.parameters(), strict=True)]
+    assert any(differ)
 
 
 def test_displacement_history_is_newest_first_and_zero_before_the_start():

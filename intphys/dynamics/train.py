@@ -267,15 +267,13 @@ class Trainer:
         order = self.epoch_order(epoch)
         b = self.size.batch_size
         rows = order[pos * b:(pos + 1) * b]
-        batch = [self.windows[i] for i in rows]
+        episodes, batch = self.train, [self.windows[i] for i in rows]
         if self.params.dynamics.rotation_augment[self.scene]:  # each window its own turned copy of its episode
             angles = self.epoch_angles(epoch)[rows]
-            episodes = [rotate_episode(self.train[i], rotation_z(a), self.st.shape_spacing)
+            episodes = [rotate_episode(episodes[i], rotation_z(a), self.st.shape_spacing)
                         for (i, _), a in zip(batch, angles, strict=True)]  # fmt: skip
-            losses = windows_loss(self.model, episodes, [(k, t) for k, (_, t) in enumerate(batch)], self.st,
-                                  self.device)  # fmt: skip
-        else:
-            losses = windows_loss(self.model, self.train, batch, self.st, self.device)
+            batch = [(k, t) for k, (_, t) in enumerate(batch)]
+        losses = windows_loss(self.model, episodes, batch, self.st, self.device)
         guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}

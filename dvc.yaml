@@ -389,6 +389,7 @@ stages:
       - dynamics.sizes
       - dynamics.rollout_steps
       - dynamics.rotation_augment
+      - dynamics.centroid_weight
       - evaluate
     outs:
       - reports/results.md:

@@ -238,6 +238,11 @@ dynamics:
     FluidCubeShake: {tiny: 0.1, default: 0.08, paper: 0.08}
     GranularPush: {tiny: 0.1, default: 0.08, paper: 0.08}
   spacing_weight: 10.0              # sigma (paper: 10)
+  centroid_weight:                  # |mean of an object's predicted points - mean of its next extracted points|^2,
+    FluidPour: {tiny: 0.0, default: 0.0, paper: 0.0}         # weighted per object (0: the paper's loss; README:
+    FluidCubeShake: {tiny: 10.0, default: 10.0, paper: 0.0}  # the shaken water followed its container only in part;
+                                    #   default chosen of 3, 10, 30, 100 by validation)
+    GranularPush: {tiny: 0.0, default: 0.0, paper: 0.0}
   shape_spacing: {tiny: 0.1, default: 0.1, paper: 0.0}   # shapes' points in the graph, one per cell (0: all; README)
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement

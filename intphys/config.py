@@ -670,6 +670,10 @@ class DynamicsParams:
     """The shapes' points enter the graph thinned to one per cell of this side (0: all)."""
     spacing_weight: float
     """sigma of the spacing loss (paper: 10); 0 turns it off (the ablation)."""
+    centroid_weight: dict[SceneName, dict[ScaleName, float]]
+    """Weight of the centroid term: per object, the squared distance between the mean of
+    its predicted points and the mean of its next extracted points (no correspondence
+    needed); 0 is the paper's loss."""
     lr_factor: float
     lr_patience: int
     sizes: dict[ScaleName, DynamicsSizeParams]
@@ -693,13 +697,17 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        for name in ("radius", "spacing_d_min"):
+        for name in ("radius", "spacing_d_min", "centroid_weight"):
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:
                 _require(table[scene], scales, f"{key}.{name}.{scene}")
                 for scale in scales:
-                    _positive(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
+                    if name != "centroid_weight":
+                        _positive(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
+                    elif table[scene][scale] < 0:
+                        got = table[scene][scale]
+                        raise ConfigError(f"{key}.{name}.{scene}.{scale}: expected a number >= 0, got {got}")
 
 
 @dataclass(frozen=True)

@@ -200,6 +200,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     """reports/results.md: the tables from the metrics, the figures, the claims."""
     size, bsize = p.perception.sizes[p.scale], p.baselines.sizes[p.scale]
     dsize = p.dynamics.sizes[p.scale]
+    weights = {s: p.dynamics.centroid_weight[s][p.scale] for s in SCENES}
+    centroid = ", ".join(f"weighted {w:g} on {s}" for s, w in weights.items() if w > 0)
     L = [
         "# Results",
         "",
@@ -214,7 +216,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"latent dynamics ({bsize.dynamics_rollout_steps}-step rollouts); latent size {bsize.latent}.",
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
-        f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}.",
+        f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
+        f"{centroid or 'on no scene (the paper loss)'}.",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

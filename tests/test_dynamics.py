@@ -23,9 +23,16 @@ from intphys.dynamics.data import (
 from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
 from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
-from intphys.dynamics.train import StepSettings, Trainer, TrainingError, windows_loss
-from intphys.labels import CUBE0, FLUID
-from intphys.metrics.pointsets import chamfer, chamfer_naive, chamfer_np, spacing_loss, spacing_loss_naive
+from intphys.dynamics.train import PointState, StepSettings, Trainer, TrainingError, frame_loss, windows_loss
+from intphys.labels import CUBE0, FLUID, cube_label
+from intphys.metrics.pointsets import (
+    centroid_gap,
+    chamfer,
+    chamfer_naive,
+    chamfer_np,
+    spacing_loss,
+    spacing_loss_naive,
+)
 from intphys.runtime import tune_allocator
 
 ST = StepSettings(history=2, radius=0.35, d_min=0.08, spacing_weight=10.0, rollout_steps=2, supervision="points")
@@ -215,6 +222,41 @@ def test_chamfer_and_spacing_against_naive_and_by_hand():
     assert float(chamfer(p, q)) == pytest.approx(float(chamfer_naive(p, q)), rel=1e-5)
     assert float(spacing_loss(p, 0.3)) == pytest.approx(float(spacing_loss_naive(p, 0.3)), rel=1e-5)
     assert chamfer_np(np.zeros((0, 3)), q.numpy()) != chamfer_np(np.zeros((0, 3)), q.numpy())  # NaN when empty
+
+
+def test_centroid_gap_by_hand_moves_every_point_alike():
+    a = torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]], requires_grad=True)
+    b = torch.tensor([[1.0, 1.0, 0.0], [1.0, 3.0, 0.0], [1.0, 2.0, 3.0]])
+    # means (1, 0, 0) and (1, 2, 1): 0 + 4 + 1
+    gap = centroid_gap(a, b)
+    assert gap.item() == pytest.approx(5.0)
+    gap.backward()
+    # d/da_i = 2 (mean a - mean b) / n, the same for every point
+    np.testing.assert_allclose(a.grad.numpy(), [[0.0, -2.0, -1.0]] * 2)
+    with pytest.raises(ValueError, match="empty"):
+        centroid_gap(a[:0], b)
+
+
+def test_frame_loss_centroid_term_per_object_and_its_weight_in_the_total():
+    cube1 = cube_label(1)
+    target = np.array([[0, 0, 0], [0, 2, 0], [5, 5, 5], [9, 9, 9]], np.float32)
+    t_labels = np.array([FLUID, FLUID, CUBE0, CUBE0], np.uint8)
+    ep = Episode("t", "Env1", "train", [(target, t_labels)] * 3, np.zeros((3, 1, 3), np.float32))
+    pred = PointState(torch.tensor([[1.0, 1.0, 0.0], [7.0, 7.0, 9.0], [0.0, 0.0, 0.0]]),
+                      np.array([FLUID, CUBE0, cube1], np.uint8), torch.zeros(3, 2, 3))  # fmt: skip
+    st = dataclasses.replace(ST, centroid_weight=3.0)
+    terms = frame_loss(pred, ep, 1, st)
+    # fluid: (1, 1, 0) against (0, 1, 0) -> 1; cube 0: (7, 7, 9) against (7, 7, 7) -> 4; cube 1 has no target
+    assert float(terms["centroid"]) == pytest.approx(5.0)
+    want = chamfer(pred.pos[:1], torch.as_tensor(target[:2])) + chamfer(pred.pos[1:2], torch.as_tensor(target[2:]))
+    assert float(terms["chamfer"]) == pytest.approx(float(want))
+    # the total weighs it in; at 0 it is the paper's loss
+    ep2, model = toy_episode(), net()
+    on = windows_loss(model, [ep2], [(0, 0)], dataclasses.replace(ST, centroid_weight=3.0))
+    off = windows_loss(model, [ep2], [(0, 0)], ST)
+    assert float(off["total"]) == pytest.approx(float(off["chamfer"] + ST.spacing_weight * off["spacing"]))
+    assert float(on["total"] - off["total"]) == pytest.approx(3.0 * float(on["centroid"]), rel=1e-5)
+    assert float(on["centroid"]) > 0
 
 
 def test_losses_and_gradients_are_finite():

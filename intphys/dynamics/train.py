@@ -8,7 +8,11 @@ steps' losses are summed (the paper's L_dy). With ``supervision: particles`` the
 are tracked simulator particles with their own history and the loss is their MSE (DPI-Net).
 With ``rotation_augment`` each window is turned by its own random angle about the vertical
 axis (drawn from (seed, epoch)): the network sees only relative vectors, but nothing else
-makes it treat x and y alike, and a model trained unturned did not.
+makes it treat x and y alike, and a model trained unturned did not. With a
+``centroid_weight`` w, w times the squared distance between each object's predicted and
+extracted centroids joins each step's loss: still no correspondence, but a direct signal
+for the motion of the whole object, which the Chamfer distance to resampled points gives
+only weakly (README: the shaken water).
 
 The loop, checkpoint, resume and NaN guard follow train_perception's: one atomic file
 with config, step, model, optimiser, scheduler and RNG states; the window order of an
@@ -33,7 +37,7 @@ from intphys.config import Params
 from intphys.dynamics.data import Episode, rotate_episode, rotation_z
 from intphys.dynamics.graph import batch_graphs, build_graph
 from intphys.dynamics.model import DynamicsNet
-from intphys.metrics.pointsets import chamfer, spacing_loss
+from intphys.metrics.pointsets import centroid_gap, chamfer, spacing_loss
 from intphys.perception.train import (
     TrainingError,
     _plain,
@@ -60,13 +64,14 @@ class StepSettings:
     rollout_steps: int
     supervision: str
     shape_spacing: float = 0.0
+    centroid_weight: float = 0.0
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
     d = p.dynamics
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
-                        d.supervision, d.shape_spacing[p.scale])  # fmt: skip
+                        d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale])  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
@@ -76,6 +81,7 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
+    d["centroid_weight"] = d["centroid_weight"][scene][p.scale]
     d["shape_spacing"] = d["shape_spacing"][p.scale]
     d["rotation_augment"] = d["rotation_augment"][scene]
     if spacing_weight is not None:
@@ -140,23 +146,25 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
 
 
 def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[str, torch.Tensor]:
-    """The loss of a prediction of frame t: Chamfer per object against its extracted
-    points (objects missing from either side are skipped) plus the spacing loss; or the
-    MSE against the tracked particles."""
+    """The loss terms of a prediction of frame t: Chamfer per object against its extracted
+    points (objects missing from either side are skipped), the spacing loss, and the
+    squared distance between each object's predicted and extracted centroids; or the MSE
+    against the tracked particles."""
     zero = pred.pos.sum() * 0.0
     if st.supervision == "particles":
         target = torch.as_tensor(ep.frames[t][0], device=pred.pos.device)
-        return {"chamfer": ((pred.pos - target) ** 2).sum(1).mean(), "spacing": zero}
+        return {"chamfer": ((pred.pos - target) ** 2).sum(1).mean(), "spacing": zero, "centroid": zero}
     pts, labels = ep.frames[t]
     target = torch.as_tensor(pts, device=pred.pos.device)
-    c, s = zero, zero
+    c, s, m = zero, zero, zero
     for lab in np.unique(pred.labels):
         mine = torch.as_tensor(pred.labels == lab, device=pred.pos.device)
         theirs = torch.as_tensor(labels == lab, device=pred.pos.device)
         if theirs.any():
             c = c + chamfer(pred.pos[mine], target[theirs])
+            m = m + centroid_gap(pred.pos[mine], target[theirs])
         s = s + spacing_loss(pred.pos[mine], st.d_min)
-    return {"chamfer": c, "spacing": s}
+    return {"chamfer": c, "spacing": s, "centroid": m}
 
 
 def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tuple[int, int]],
@@ -165,16 +173,16 @@ def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tupl
     eps = [episodes[i] for i, _ in windows]
     times = [t for _, t in windows]
     states = [initial_state(ep, t, st.history, device) for ep, t in zip(eps, times, strict=True)]
-    total = {"chamfer": torch.zeros((), device=device), "spacing": torch.zeros((), device=device)}
+    total = {k: torch.zeros((), device=device) for k in ("chamfer", "spacing", "centroid")}
     for k in range(st.rollout_steps):
         states = model_step(model, states, eps, [t + k for t in times], st)
         if not all(torch.isfinite(s.pos).all() for s in states):  # no graph can be built on NaN
             nan = torch.full((), math.nan, device=device)
-            return {"chamfer": nan, "spacing": nan, "total": nan}
+            return {"chamfer": nan, "spacing": nan, "centroid": nan, "total": nan}
         for s, ep, t in zip(states, eps, times, strict=True):
             for name, v in frame_loss(s, ep, t + k + 1, st).items():
                 total[name] = total[name] + v / len(windows)
-    total["total"] = total["chamfer"] + st.spacing_weight * total["spacing"]
+    total["total"] = total["chamfer"] + st.spacing_weight * total["spacing"] + st.centroid_weight * total["centroid"]
     return total
 
 
@@ -287,7 +295,7 @@ class Trainer:
         while self.step < self.total_steps:
             losses = self.train_step()
             row = {"train/loss": losses["total"], "train/chamfer": losses["chamfer"],
-                   "train/spacing": losses["spacing"]}  # fmt: skip
+                   "train/spacing": losses["spacing"], "train/centroid": losses["centroid"]}  # fmt: skip
             if self.step % self.size.val_every == 0 or self.step == self.total_steps:
                 val = self.validate()
                 if math.isfinite(val):

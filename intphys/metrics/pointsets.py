@@ -24,6 +24,15 @@ def chamfer_naive(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return ab + ba
 
 
+def centroid_gap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """|mean(a) - mean(b)|^2 of two point sets (n, 3) and (m, 3): a set-level term that
+    needs no correspondence, with a gradient that moves every point of a alike. Both sets
+    must be non-empty."""
+    if len(a) == 0 or len(b) == 0:
+        raise ValueError(f"centroid_gap: empty point set (a {tuple(a.shape)}, b {tuple(b.shape)})")
+    return (a.mean(0) - b.mean(0)).square().sum()
+
+
 def nearest_gap(x: torch.Tensor) -> torch.Tensor:
     """(n,) distance of each point to its nearest other point (inf when alone)."""
     d = torch.cdist(x, x)

@@ -252,8 +252,9 @@ def test_frame_loss_centroid_term_per_object_and_its_weight_in_the_total():
     assert float(terms["chamfer"]) == pytest.approx(float(want))
     # the total weighs it in; at 0 it is the paper's loss
     ep2, model = toy_episode(), net()
-    on = windows_loss(model, [ep2], [(0, 0)], dataclasses.replace(ST, centroid_weight=3.0))
-    off = windows_loss(model, [ep2], [(0, 0)], ST)
+    with torch.no_grad():
+        on = windows_loss(model, [ep2], [(0, 0)], dataclasses.replace(ST, centroid_weight=3.0))
+        off = windows_loss(model, [ep2], [(0, 0)], ST)
     assert float(off["total"]) == pytest.approx(float(off["chamfer"] + ST.spacing_weight * off["spacing"]))
     assert float(on["total"] - off["total"]) == pytest.approx(3.0 * float(on["centroid"]), rel=1e-5)
     assert float(on["centroid"]) > 0

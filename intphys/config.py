@@ -697,17 +697,13 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        for name in ("radius", "spacing_d_min", "centroid_weight"):
+        for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative)):
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:
                 _require(table[scene], scales, f"{key}.{name}.{scene}")
                 for scale in scales:
-                    if name != "centroid_weight":
-                        _positive(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
-                    elif table[scene][scale] < 0:
-                        got = table[scene][scale]
-                        raise ConfigError(f"{key}.{name}.{scene}.{scale}: expected a number >= 0, got {got}")
+                    check(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
 
 
 @dataclass(frozen=True)
@@ -950,6 +946,11 @@ def _require(mapping: dict, names: typing.Iterable[str], key: str) -> None:
 def _positive(value: float, key: str) -> None:
     if not value > 0:
         raise ConfigError(f"{key}: expected a number > 0, got {value}")
+
+
+def _non_negative(value: float, key: str) -> None:
+    if not value >= 0:
+        raise ConfigError(f"{key}: expected a number >= 0, got {value}")
 
 
 def _ordered(rng: tuple[float, float], key: str, positive: bool = False) -> None:

@@ -390,6 +390,7 @@ stages:
       - dynamics.rollout_steps
       - dynamics.rotation_augment
       - dynamics.centroid_weight
+      - dynamics.frame_average
       - evaluate
     outs:
       - reports/results.md:

@@ -244,6 +244,10 @@ dynamics:
                                     #   default chosen of 3, 10, 30, 100 by validation)
     GranularPush: {tiny: 0.0, default: 0.0, paper: 0.0}
   shape_spacing: {tiny: 0.1, default: 0.1, paper: 0.0}   # shapes' points in the graph, one per cell (0: all; README)
+  frame_average:                    # rollout steps averaged over this many turns about the vertical axis (1: none;
+    FluidPour: {tiny: 1, default: 1, paper: 1}               #   rollouts only, training unchanged; chosen per
+    FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   scene of 1, 4, 8 by the validation rollouts, README)
+    GranularPush: {tiny: 4, default: 4, paper: 1}
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:

@@ -674,6 +674,9 @@ class DynamicsParams:
     """Weight of the centroid term: per object, the squared distance between the mean of
     its predicted points and the mean of its next extracted points (no correspondence
     needed); 0 is the paper's loss."""
+    frame_average: dict[SceneName, dict[ScaleName, int]]
+    """Turns about the vertical axis each rollout step is averaged over (1: none; 4: the
+    step is equivariant to quarter turns). Rollouts only: training is unchanged."""
     lr_factor: float
     lr_patience: int
     sizes: dict[ScaleName, DynamicsSizeParams]
@@ -697,7 +700,8 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative)):
+        for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
+                            ("frame_average", _positive)):  # fmt: skip
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:

@@ -202,6 +202,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     dsize = p.dynamics.sizes[p.scale]
     weights = {s: p.dynamics.centroid_weight[s][p.scale] for s in SCENES}
     centroid = ", ".join(f"weighted {w:g} on {s}" for s, w in weights.items() if w > 0)
+    turns = {s: p.dynamics.frame_average[s][p.scale] for s in SCENES}
+    averaged = ", ".join(f"over {k} turns on {s}" for s, k in turns.items() if k > 1)
     L = [
         "# Results",
         "",
@@ -217,7 +219,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
-        f"{centroid or 'on no scene (the paper loss)'}.",
+        f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
+        f"{averaged or 'on no scene'}.",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

@@ -22,7 +22,7 @@ from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, 
 from intphys.config import SCENES  # noqa: E402
 from intphys.dynamics.data import load_episodes, tracked_particles  # noqa: E402
 from intphys.dynamics.evaluate import evaluate_split, write_curves_csv, write_rollout_gif  # noqa: E402
-from intphys.dynamics.train import Trainer, TrainingError  # noqa: E402
+from intphys.dynamics.train import Trainer, TrainingError, step_settings  # noqa: E402
 from intphys.io.sim import open_sim, trajectory_ids  # noqa: E402
 from intphys.io.stores import atomic_store  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> None:
     log.info("%s: trained in %.1f s", args.scene, train_s)
 
     model = trainer.model.cpu().eval()
+    st = step_settings(p, args.scene, spacing_weight)  # the rollouts' steps, frame-averaged by params
     metrics: dict = {}
     plots = Path(args.plots)
     start = time.perf_counter()
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
             if name == "ind":  # the GIF's trajectory first
                 i = dp.preview.trajectory
                 eps = [eps[i], *eps[:i], *eps[i + 1:]]
-            summary, mean_curves, first = evaluate_split(model, eps, trainer.st, store)
+            summary, mean_curves, first = evaluate_split(model, eps, st, store)
             metrics[name] = summary
             write_curves_csv(plots / f"chamfer_{name}.csv", mean_curves)
             if name == "ind":
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> None:
                              pred, v.get("truth", {}).get("chamfer_mean"), v["extracted"]["chamfer_mean"])  # fmt: skip
     metrics["train"] = {"steps": trainer.step, "best_val_chamfer": trainer.best_val, "windows": len(trainer.windows),
                         "supervision": dp.supervision}  # fmt: skip
+    metrics["rollout"] = {"frame_average": st.turns}
     log.info("%s: evaluated in %.1f s", args.scene, time.perf_counter() - start)
     write_json(args.metrics, metrics)
 

@@ -500,6 +500,16 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.centroid_weight.FluidCubeShake.default: expected a number >= 0, got -1.0",
         ),
         (
+            "dynamics.frame_average.GranularPush.default",
+            0,
+            "dynamics.frame_average.GranularPush.default: expected a number > 0, got 0",
+        ),
+        (
+            "dynamics.frame_average.GranularPush.tiny",
+            2.5,
+            "dynamics.frame_average.GranularPush.tiny: expected an integer, got 2.5",
+        ),
+        (
             "scenes.FluidCubeShake.actions.segment_s",
             [0.8, 0.35],
             "scenes.FluidCubeShake.actions.segment_s: expected [min, max] with 0 < min <= max, got [0.8, 0.35]",
@@ -636,6 +646,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("scales.tiny.settings", "scales.tiny.settings: missing (expected a list of one of"),
         ("dynamics.rotation_augment.GranularPush", "dynamics.rotation_augment.GranularPush: missing"),
         ("dynamics.centroid_weight.FluidPour.paper", "dynamics.centroid_weight.FluidPour.paper: missing"),
+        ("dynamics.frame_average.FluidCubeShake", "dynamics.frame_average.FluidCubeShake: missing"),
     ],
 )
 def test_missing_key(tmp_path, dotted, expected):

@@ -23,7 +23,15 @@ from intphys.dynamics.data import (
 from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
 from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
-from intphys.dynamics.train import PointState, StepSettings, Trainer, TrainingError, frame_loss, windows_loss
+from intphys.dynamics.train import (
+    PointState,
+    StepSettings,
+    Trainer,
+    TrainingError,
+    frame_loss,
+    step_settings,
+    windows_loss,
+)
 from intphys.labels import CUBE0, FLUID, cube_label
 from intphys.metrics.pointsets import (
     centroid_gap,
@@ -174,6 +182,48 @@ def test_shapes_move_as_known():
     g = graph_of(ep, 2)
     disp = model(g)
     torch.testing.assert_close(disp[g.objects:], g.next_disp[g.objects:])
+
+
+def test_frame_average_is_equivariant_to_quarter_turns_cancels_a_fixed_drift_and_keeps_rigid_and_shapes():
+    m = net(5)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    ep = toy_episode(seed=5)
+    g = graph_of(ep, 3)
+    with torch.no_grad():
+        assert torch.equal(m(g, 1), m(g))  # one turn is the plain network
+        quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        turned = dataclasses.replace(g, pos=g.pos @ quarter.T, history=g.history @ quarter.T,
+                                     next_disp=g.next_disp @ quarter.T)  # fmt: skip
+        plain_gap = (m(turned) - m(g) @ quarter.T).abs().max()
+        avg = m(g, 4)
+        torch.testing.assert_close(m(turned, 4), avg @ quarter.T, atol=1e-6, rtol=1e-5)
+        assert plain_gap > 100 * (m(turned, 4) - avg @ quarter.T).abs().max()  # the plain network is not
+        torch.testing.assert_close(avg[g.objects:], g.next_disp[g.objects:])  # shapes still move as known
+        cube = torch.nonzero(g.instance == 0).squeeze(1)
+        src, dst = g.pos[cube], g.pos[cube] + avg[cube]
+        r, t = rigid_fit(src, dst)
+        torch.testing.assert_close(src @ r.T + t, dst, atol=1e-5, rtol=1e-5)  # still one rigid motion
+        # a network that answers everything with the same horizontal drift: averaged, the drift is gone
+        m.predictor[-1].weight.zero_()
+        m.predictor[-1].bias.copy_(torch.tensor([0.5, -0.3, 0.2]))
+        fluid = torch.nonzero(g.instance < 0).squeeze(1)[: g.objects - len(cube)]
+        drift = m(g, 4)[fluid]
+        torch.testing.assert_close(drift[:, :2], torch.zeros_like(drift[:, :2]), atol=1e-6, rtol=0)
+        torch.testing.assert_close(drift[:, 2], m(g)[fluid, 2])  # the vertical part stays
+
+
+def test_rollouts_use_the_frame_average_and_training_steps_without_it(params, tmp_path):
+    ep, model = toy_episode(frames=5), net(2)
+    torch.nn.init.normal_(model.predictor[-1].weight, std=0.1)
+    plain, avg = rollout(model, ep, ST), rollout(model, ep, dataclasses.replace(ST, turns=4))
+    assert not np.allclose(plain[-1][0], avg[-1][0])
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    table = {s: {k: 4 for k in ("tiny", "default", "paper")} for s in ("FluidPour", "FluidCubeShake", "GranularPush")}
+    q = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, frame_average=table))
+    assert step_settings(q, "FluidCubeShake").turns == 4
+    tr = Trainer(q, "FluidCubeShake", [ep], [ep], tmp_path / "f.pt")
+    assert tr.st.turns == 1
+    assert tr.config == Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "g.pt").config  # resumable alike
 
 
 # --- the rigid constraint -------------------------------------------------------------

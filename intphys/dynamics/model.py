@@ -17,6 +17,9 @@ concatenations, the reference the tests hold ``forward`` to.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import torch
 from torch import nn
 
@@ -134,9 +137,24 @@ class DynamicsNet(nn.Module):
         same = ((ri >= 0) & (ri == si)).to(rel.dtype)[:, None]
         return torch.cat([rel, dist, etype, same], 1)
 
-    def forward(self, g: Graph) -> torch.Tensor:
+    def forward(self, g: Graph, turns: int = 1) -> torch.Tensor:
         """(N, 3) predicted displacement of every node to t+1; shapes get their known
-        one, rigid bodies an exact rigid motion."""
+        one, rigid bodies an exact rigid motion. With ``turns`` k > 1 the network's
+        displacements are averaged over the graph turned by 360/k degree steps about the
+        vertical axis (each turned back), which makes the step exactly equivariant to
+        those turns and cancels any fixed horizontal drift; the rigid fit comes after."""
+        if turns == 1:
+            return self._predict(g, self.raw_displacement(g))
+        disp = torch.zeros_like(g.pos)
+        for k in range(turns):
+            r = _turn(2 * math.pi * k / turns, g.pos)
+            turned = dataclasses.replace(g, pos=g.pos @ r.T, history=g.history @ r.T, next_disp=g.next_disp @ r.T)
+            disp += self.raw_displacement(turned) @ r  # turned back: r^T d, row-wise
+        return self._predict(g, disp / turns)
+
+    def raw_displacement(self, g: Graph) -> torch.Tensor:
+        """(N, 3) the state predictor's displacement of every node, before the known
+        shape motions and the rigid constraint are applied."""
         v, e = self.node_features(g), self.edge_features(g)
         rec, snd, n = g.receivers, g.senders, g.nodes
         g_e = self.edge_rest(self.edge_in(v, rec, snd, e).relu_())
@@ -145,7 +163,7 @@ class DynamicsNet(nn.Module):
         for _ in range(self.steps):
             g_l = self.prop_edge(h, rec, snd, None).addmm_(g_l, self.prop_edge_self.weight.T).relu_()
             h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
-        return self._predict(g, h)
+        return self.norm.displacement_inverse(self.predictor(h))
 
     def forward_naive(self, g: Graph) -> torch.Tensor:
         """``forward`` as Algorithm 1 reads: every edge layer on its concatenated inputs,
@@ -158,13 +176,18 @@ class DynamicsNet(nn.Module):
         for _ in range(self.steps):
             g_l = torch.relu(self.prop_edge.full(torch.cat([h[rec], h[snd]], 1)) + self.prop_edge_self(g_l))
             h = torch.relu(self.prop_node(torch.cat([h, aggregate_naive(g_l, rec, n)], 1))) + h
-        return self._predict(g, h)
+        return self._predict(g, self.norm.displacement_inverse(self.predictor(h)))
 
-    def _predict(self, g: Graph, h: torch.Tensor) -> torch.Tensor:
-        disp = self.norm.displacement_inverse(self.predictor(h))
+    def _predict(self, g: Graph, disp: torch.Tensor) -> torch.Tensor:
         shape = (g.cls == SHAPE_CLASS)[:, None]
         disp = torch.where(shape, g.next_disp, disp)
         return rigid_project(g.pos, disp, g.instance)
+
+
+def _turn(angle: float, like: torch.Tensor) -> torch.Tensor:
+    """(3, 3) rotation by ``angle`` about z, of ``like``'s dtype and device."""
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=like.dtype, device=like.device)
 
 
 # --- the rigid constraint -------------------------------------------------------------

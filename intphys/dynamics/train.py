@@ -65,19 +65,23 @@ class StepSettings:
     supervision: str
     shape_spacing: float = 0.0
     centroid_weight: float = 0.0
+    turns: int = 1
+    """Frame average of each step (``DynamicsNet.forward``); training always steps with 1."""
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
+    """The settings of a rollout step; the Trainer replaces ``turns`` by 1."""
     d = p.dynamics
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
-                        d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale])  # fmt: skip
+                        d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale],
+                        d.frame_average[scene][p.scale])  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
     """Everything that decides the trained weights (device and threads only change speed)."""
     d = dataclasses.asdict(p.dynamics)
-    for k in ("device", "threads", "sizes", "preview"):
+    for k in ("device", "threads", "sizes", "preview", "frame_average"):  # frame_average: rollouts only
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
@@ -133,7 +137,7 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
         spos, shist, snext = ep.shape_state(t, st.history, st.shape_spacing)
         graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius))
     batch, slices = batch_graphs(graphs)
-    disp = model(batch)
+    disp = model(batch, st.turns)
     out = []
     for s, sl in zip(states, slices, strict=True):
         d = disp[sl]
@@ -207,7 +211,8 @@ class Trainer:
     def __post_init__(self) -> None:
         p = self.params
         self.size = p.dynamics.sizes[p.scale]
-        self.st = step_settings(p, self.scene, self.spacing_weight)
+        # trained on single steps (turned windows do the averaging's work); frame_average is for rollouts
+        self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1)
         self.config = training_config(p, self.scene, self.spacing_weight)
         torch.manual_seed(p.seed)
         random.seed(p.seed)

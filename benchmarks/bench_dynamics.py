@@ -7,9 +7,11 @@ with the allocator tuned as the dynamics stages tune it (``--default-allocator``
 defaults, to measure what the tuning is worth).
 
 With ``--train``, also a training step on the same graphs (forward, backward of a squared
-sum of the prediction, Adam), which the stages' wall time is mostly made of.
+sum of the prediction, Adam), which the stages' wall time is mostly made of. With
+``--turns K``, also the network averaged over K turns about the vertical axis, as the
+rollouts of the scenes with ``dynamics.frame_average: K`` run it.
 
-    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train]
+    python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train] [--turns 4]
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
     ap.add_argument("--train", action="store_true", help="also time a training step on the same graphs")
+    ap.add_argument("--turns", type=int, default=1, help="also time the network averaged over this many turns")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
@@ -116,6 +119,15 @@ def main() -> None:
         print(f"{nodes} | {len(g.receivers)} | {nb:.1f} | {1e3 * statistics.median(graph_t):.1f} | "
               f"{1e3 * statistics.median(net_t):.1f} | {1e3 * statistics.median(step_t):.1f} | "
               f"{1e3 * edge_products(len(g.receivers), d.hidden, d.propagation_steps):.1f} | <= {target:.0f} ms")
+        if args.turns > 1:
+            with torch.no_grad():
+                times = []
+                for r in range(args.repeats + 3):
+                    t0 = time.perf_counter()
+                    model(build_graph(x, labels, zeros, floor, hist, nxt, radius), args.turns)
+                    if r >= 3:
+                        times.append(time.perf_counter() - t0)
+            print(f"{nodes} nodes: step averaged over {args.turns} turns {1e3 * statistics.median(times):.1f} ms")
         if args.train:
             print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
 

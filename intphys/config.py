@@ -564,6 +564,10 @@ class PointsParams:
     """Each object keeps at least this many points (or all it has)."""
     chunk: int
     """Points per query of the field."""
+    cube_labels: Literal["head", "masks"]
+    """Which cube a cube cell belongs to: the field's label head's answer, or the vote of
+    the input views' colour-prior masks at its projection (the head knows only the cubes
+    of the training trajectories)."""
     regions: dict[SceneName, tuple[float, float, float, float, float, float]]
     """xmin, xmax, ymin, ymax, zmin, zmax of the grid; where the scene's fluid, cubes and
     grains can be."""

@@ -647,6 +647,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("dynamics.rotation_augment.GranularPush", "dynamics.rotation_augment.GranularPush: missing"),
         ("dynamics.centroid_weight.FluidPour.paper", "dynamics.centroid_weight.FluidPour.paper: missing"),
         ("dynamics.frame_average.FluidCubeShake", "dynamics.frame_average.FluidCubeShake: missing"),
+        ("points.cube_labels", "points.cube_labels: missing (expected one of 'head', 'masks')"),
     ],
 )
 def test_missing_key(tmp_path, dotted, expected):

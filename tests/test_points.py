@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,15 @@ from intphys.config import load_params
 from intphys.labels import BACKGROUND, FLUID, SHAPE, cube_label
 from intphys.perception.model import N_LABELS, label_to_class
 from intphys.perception.rays import pixel_rays
-from intphys.points.extract import ExtractSettings, Grid, candidate_cells, extract_frame, in_visual_hull, occupancy
+from intphys.points.extract import (
+    ExtractSettings,
+    Grid,
+    candidate_cells,
+    extract_frame,
+    in_visual_hull,
+    occupancy,
+    vote_cube_labels,
+)
 from intphys.points.fps import farthest_points, farthest_points_naive, sample_count
 from intphys.render.cameras import camera_rig
 
@@ -136,6 +146,37 @@ def test_labels_come_from_the_field_and_shapes_and_background_are_dropped():
     assert len(cube) and (np.linalg.norm(cube - (-0.6, 0.6, 0.3), axis=1) <= 0.15 + 0.1).all()
     fluid = pts[labels == FLUID]
     assert (np.linalg.norm(fluid - CENTRE, axis=1) <= RADIUS + 0.1).all()
+
+
+def test_cube_cells_take_the_cube_the_masks_show_ties_and_unseen_keep_the_fields_label():
+    w2c, K = cameras()
+    ball = ((-0.3, 0.4, 0.4), 0.2)
+    # the field calls the ball cube 1 (as a head that never saw a third cube would); the masks show cube 2
+    regions = [(CENTRE, 0.2, FLUID), (*ball, cube_label(1))]
+    masks = silhouettes(w2c, K, 48, [(CENTRE, 0.2, FLUID), (*ball, cube_label(2))])
+    field = AnalyticField(regions)
+    head = extract_frame(field, torch.zeros(1), w2c, K, masks, (48, 48), settings())
+    voting = dataclasses.replace(settings(), cube_votes=True)
+    voted = extract_frame(field, torch.zeros(1), w2c, K, masks, (48, 48), voting)
+    assert set(np.unique(head[1])) == {FLUID, cube_label(1)}
+    assert set(np.unique(voted[1])) == {FLUID, cube_label(2)}  # every cube cell re-labelled, the fluid untouched
+    np.testing.assert_array_equal(np.sort(head[0], 0), np.sort(voted[0], 0))  # the same cells
+    # by hand, one point seen by all 6 views, the others' pixels fluid
+    pt = np.array([[-0.3, 0.4, 0.4]], np.float32)
+    far = silhouettes(w2c, K, 48, [((-0.3, 0.4, 0.4), 0.05, 1)]) == 0  # pixels away from the point
+
+    def shown(*cubes):
+        return np.where(far, FLUID, np.asarray(cubes, np.uint8)[:, None, None]).astype(np.uint8)
+
+    def vote(label, m):
+        return int(vote_cube_labels(pt, np.array([label], np.uint8), w2c, K, m)[0])
+
+    c0, c1, c2 = cube_label(0), cube_label(1), cube_label(2)
+    assert vote(c2, shown(c0, c0, c0, c2, c2, c2)) == c2  # a tie keeps the field's label
+    assert vote(c2, shown(c0, c0, c0, c0, c2, c2)) == c0  # the majority wins
+    assert vote(c1, shown(c2, c2, FLUID, FLUID, BACKGROUND, c2)) == c2  # views without a cube do not vote
+    assert vote(c1, shown(FLUID, FLUID, FLUID, BACKGROUND, BACKGROUND, SHAPE)) == c1  # no cube seen: kept
+    assert vote(FLUID, shown(c2, c2, c2, c2, c2, c2)) == FLUID  # only cube cells are voted
 
 
 def test_each_object_is_subsampled_to_its_ratio():

@@ -4,9 +4,10 @@ representation from pixelNeRF" and supplementary "Sampling 3D points").
 For one frame: the field is conditioned on the frame's input views; its density is
 queried at the centres of a regular grid over the scene's region; a cell is kept when
 its occupancy 1 - exp(-sigma * delta) (delta: the cube root of the cell volume) exceeds
-the threshold; each kept cell takes the label the field's label head gives it; actuated
-and static shapes and the background are dropped; each object is subsampled by farthest
-point sampling.
+the threshold; each kept cell takes the label the field's label head gives it (with
+``cube_labels: masks``, a cube cell's instance then comes from a vote of the input views'
+masks); actuated and static shapes and the background are dropped; each object is
+subsampled by farthest point sampling.
 
 A dense query is most of the cost, and most of the grid is empty, so two cheap tests
 come first:
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from intphys.labels import BACKGROUND, SHAPE
+from intphys.labels import BACKGROUND, CUBE0, SHAPE
 from intphys.perception.model import class_to_label, project_points
 from intphys.points.fps import farthest_points, sample_count
 
@@ -99,6 +100,35 @@ def query_field(
     return torch.cat(sig).numpy(), torch.cat(lab).numpy()
 
 
+def vote_cube_labels(
+    points: np.ndarray, labels: np.ndarray, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray
+) -> np.ndarray:  # fmt: skip
+    """``labels`` (N,) with each cube cell's (label >= CUBE0) replaced by the cube label
+    that most input views' ``masks`` (V, H, W) show where its centre projects; views that
+    show no cube there do not vote, ties go to the field's label, and a cell no view shows
+    as a cube keeps it. The label head knows only the cubes of the training trajectories
+    (Extrapolate adds a third); the colour prior tells every cube apart."""
+    cube = np.flatnonzero(labels >= CUBE0)
+    if len(cube) == 0:
+        return labels
+    v, h, w = masks.shape
+    uv, z = project_points(torch.from_numpy(points[cube])[None], torch.from_numpy(w2c), torch.from_numpy(K))
+    uv, z = uv[0].numpy(), z[0].numpy()  # (V, n, 2), (V, n)
+    col, row = np.floor(uv[..., 0]).astype(np.int64), np.floor(uv[..., 1]).astype(np.int64)
+    seen = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    shown = np.zeros(seen.shape, np.int64)
+    for i in range(v):
+        shown[i, seen[i]] = masks[i, row[i, seen[i]], col[i, seen[i]]]
+    n_cubes = int(max(shown.max(), labels[cube].max())) - CUBE0 + 1
+    counts = np.zeros((len(cube), n_cubes))
+    vi, ci = np.nonzero(shown >= CUBE0)
+    np.add.at(counts, (ci, shown[vi, ci] - CUBE0), 1.0)
+    counts[np.arange(len(cube)), labels[cube] - CUBE0] += 0.5  # ties (and no vote) keep the field's label
+    out = labels.copy()
+    out[cube] = (counts.argmax(1) + CUBE0).astype(labels.dtype)
+    return out
+
+
 @dataclass(frozen=True)
 class ExtractSettings:
     grid: Grid
@@ -115,6 +145,8 @@ class ExtractSettings:
     """Each object keeps at least this many points (or all it has)."""
     chunk: int
     """Points per query of the field."""
+    cube_votes: bool = False
+    """Cube cells take their instance from the masks' vote (``vote_cube_labels``)."""
 
 
 def candidate_cells(
@@ -155,6 +187,8 @@ def extract_frame(
     sigma, labels = query_field(model, feats, w2c_t, K_t, image_size, pts, st.chunk)
     keep = (1.0 - np.exp(-sigma * st.grid.delta) > st.threshold) & (labels != BACKGROUND) & (labels != SHAPE)
     pts, labels = pts[keep], labels[keep]
+    if st.cube_votes:
+        labels = vote_cube_labels(pts, labels, w2c, K, masks)
     out_p, out_l = [], []
     for lab in np.unique(labels):
         sel = np.flatnonzero(labels == lab)

@@ -31,6 +31,7 @@ def extract_settings(p: Params, scene: str) -> ExtractSettings:
         fps_ratio=pt.fps_ratio[scene][p.scale],
         min_points=pt.min_points,
         chunk=pt.chunk,
+        cube_votes=pt.cube_labels == "masks",
     )
 
 

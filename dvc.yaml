@@ -391,6 +391,7 @@ stages:
       - dynamics.rotation_augment
       - dynamics.centroid_weight
       - dynamics.frame_average
+      - points.cube_labels
       - evaluate
     outs:
       - reports/results.md:

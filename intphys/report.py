@@ -204,6 +204,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     centroid = ", ".join(f"weighted {w:g} on {s}" for s, w in weights.items() if w > 0)
     turns = {s: p.dynamics.frame_average[s][p.scale] for s in SCENES}
     averaged = ", ".join(f"over {k} turns on {s}" for s, k in turns.items() if k > 1)
+    cube_source = "the input views' masks' vote" if p.points.cube_labels == "masks" else "the field's label head"
     L = [
         "# Results",
         "",
@@ -216,6 +217,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{bsize.rays_per_frame} rays x {bsize.samples_per_ray} samples per frame, width {bsize.nerf_width}, "
         f"{bsize.nerf_blocks} blocks; the AE decodes whole target views), then {bsize.dynamics_steps} steps of the "
         f"latent dynamics ({bsize.dynamics_rollout_steps}-step rollouts); latent size {bsize.latent}.",
+        f"- Points: which cube a cube cell belongs to, from {cube_source} (`points.cube_labels: "
+        f"{p.points.cube_labels}`).",
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "

@@ -71,16 +71,26 @@ def in_visual_hull(
     view sees them. The foreground is dilated by one pixel first: a mask pixel holds the
     label of the surface at its centre, so a point just inside an object's edge may
     project onto a background pixel beside it."""
-    v, h, w = masks.shape
     fg = ndimage.binary_dilation(masks != BACKGROUND, np.ones((1, 3, 3), bool))
+    seen, hit = pixels_under(points, w2c, K, fg)
+    return seen.any(0) & ~(seen & ~hit).any(0)
+
+
+def pixels_under(
+    points: np.ndarray, w2c: np.ndarray, K: np.ndarray, images: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(V, N) whether each view sees each of ``points`` (N, 3) (in front of it, inside the
+    image), and the value of ``images`` (V, H, W) at the pixel it projects onto (0 where
+    unseen)."""
+    v, h, w = images.shape
     uv, z = project_points(torch.from_numpy(points)[None], torch.from_numpy(w2c), torch.from_numpy(K))
     uv, z = uv[0].numpy(), z[0].numpy()  # (V, N, 2), (V, N)
     col, row = np.floor(uv[..., 0]).astype(np.int64), np.floor(uv[..., 1]).astype(np.int64)
     seen = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    hit = np.zeros(seen.shape, bool)
+    values = np.zeros(seen.shape, images.dtype)
     for i in range(v):
-        hit[i, seen[i]] = fg[i, row[i, seen[i]], col[i, seen[i]]]
-    return seen.any(0) & ~(seen & ~hit).any(0)
+        values[i, seen[i]] = images[i, row[i, seen[i]], col[i, seen[i]]]
+    return seen, values
 
 
 @torch.no_grad()
@@ -111,14 +121,8 @@ def vote_cube_labels(
     cube = np.flatnonzero(labels >= CUBE0)
     if len(cube) == 0:
         return labels
-    v, h, w = masks.shape
-    uv, z = project_points(torch.from_numpy(points[cube])[None], torch.from_numpy(w2c), torch.from_numpy(K))
-    uv, z = uv[0].numpy(), z[0].numpy()  # (V, n, 2), (V, n)
-    col, row = np.floor(uv[..., 0]).astype(np.int64), np.floor(uv[..., 1]).astype(np.int64)
-    seen = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    shown = np.zeros(seen.shape, np.int64)
-    for i in range(v):
-        shown[i, seen[i]] = masks[i, row[i, seen[i]], col[i, seen[i]]]
+    _, shown = pixels_under(points[cube], w2c, K, masks)
+    shown = shown.astype(np.int64)
     n_cubes = int(max(shown.max(), labels[cube].max())) - CUBE0 + 1
     counts = np.zeros((len(cube), n_cubes))
     vi, ci = np.nonzero(shown >= CUBE0)

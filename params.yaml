@@ -250,6 +250,10 @@ dynamics:
     FluidPour: {tiny: 1, default: 1, paper: 1}               #   rollouts only, training unchanged; chosen per
     FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   scene of 1, 4, 8 by the validation rollouts, README)
     GranularPush: {tiny: 4, default: 4, paper: 1}
+  base_motion:                      # none: the network predicts each object point's whole step (the paper's);
+    FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
+    FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)
+    GranularPush: {tiny: none, default: none, paper: none}
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:

@@ -681,6 +681,10 @@ class DynamicsParams:
     frame_average: dict[SceneName, dict[ScaleName, int]]
     """Turns about the vertical axis each rollout step is averaged over (1: none; 4: the
     step is equivariant to quarter turns). Rollouts only: training is unchanged."""
+    base_motion: dict[SceneName, dict[ScaleName, Literal["none", "nearest_shape"]]]
+    """What an object point's predicted displacement is added to: none (the network's
+    displacement is the whole step, the paper's) or the known next displacement of the
+    nearest shape point, which the network then corrects (and sees as an input)."""
     lr_factor: float
     lr_patience: int
     sizes: dict[ScaleName, DynamicsSizeParams]
@@ -704,6 +708,9 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
+        _require(self.base_motion, SCENES, f"{key}.base_motion")
+        for scene in SCENES:
+            _require(self.base_motion[scene], scales, f"{key}.base_motion.{scene}")
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
                             ("frame_average", _positive)):  # fmt: skip
             table = getattr(self, name)

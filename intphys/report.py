@@ -204,6 +204,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     centroid = ", ".join(f"weighted {w:g} on {s}" for s, w in weights.items() if w > 0)
     turns = {s: p.dynamics.frame_average[s][p.scale] for s in SCENES}
     averaged = ", ".join(f"over {k} turns on {s}" for s, k in turns.items() if k > 1)
+    based = ", ".join(s for s in SCENES if p.dynamics.base_motion[s][p.scale] != "none")
     cube_source = "the input views' masks' vote" if p.points.cube_labels == "masks" else "the field's label head"
     L = [
         "# Results",
@@ -223,7 +224,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
         f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
-        f"{averaged or 'on no scene'}.",
+        f"{averaged or 'on no scene'}; each object point moved with its nearest shape point and corrected by the "
+        f"network on {based or 'no scene'} (`dynamics.base_motion`).",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
                              pred, v.get("truth", {}).get("chamfer_mean"), v["extracted"]["chamfer_mean"])  # fmt: skip
     metrics["train"] = {"steps": trainer.step, "best_val_chamfer": trainer.best_val, "windows": len(trainer.windows),
                         "supervision": dp.supervision}  # fmt: skip
-    metrics["rollout"] = {"frame_average": st.turns}
+    metrics["rollout"] = {"frame_average": st.turns, "base_motion": st.base_motion}
     log.info("%s: evaluated in %.1f s", args.scene, time.perf_counter() - start)
     write_json(args.metrics, metrics)
 

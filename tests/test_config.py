@@ -510,6 +510,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.frame_average.GranularPush.tiny: expected an integer, got 2.5",
         ),
         (
+            "dynamics.base_motion.FluidCubeShake.default",
+            "nearest",
+            "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
+        ),
+        (
             "scenes.FluidCubeShake.actions.segment_s",
             [0.8, 0.35],
             "scenes.FluidCubeShake.actions.segment_s: expected [min, max] with 0 < min <= max, got [0.8, 0.35]",
@@ -647,6 +652,8 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("dynamics.rotation_augment.GranularPush", "dynamics.rotation_augment.GranularPush: missing"),
         ("dynamics.centroid_weight.FluidPour.paper", "dynamics.centroid_weight.FluidPour.paper: missing"),
         ("dynamics.frame_average.FluidCubeShake", "dynamics.frame_average.FluidCubeShake: missing"),
+        ("dynamics.base_motion.GranularPush.tiny", "dynamics.base_motion.GranularPush.tiny: missing"),
+        ("dynamics.base_motion", "dynamics.base_motion: missing"),
         ("points.cube_labels", "points.cube_labels: missing (expected one of 'head', 'masks')"),
     ],
 )

@@ -226,6 +226,35 @@ def test_rollouts_use_the_frame_average_and_training_steps_without_it(params, tm
     assert tr.config == Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "g.pt").config  # resumable alike
 
 
+def test_base_motion_gives_objects_their_nearest_shape_step_and_an_untrained_model_follows_the_shapes():
+    ep = toy_episode(frames=6, seed=2, cube=False)
+    spos, shist, snext = ep.shape_state(2, 2)
+    pts, labels = ep.frames[2]
+    on = build_graph(torch.as_tensor(pts), labels, torch.zeros(len(pts), 2, 3), spos, shist, snext, 0.35, True)
+    off = build_graph(torch.as_tensor(pts), labels, torch.zeros(len(pts), 2, 3), spos, shist, snext, 0.35)
+    near = np.argmin(np.linalg.norm(pts[:, None] - spos[None], axis=-1), 1)  # brute force, at any distance
+    np.testing.assert_array_equal(on.next_disp[: on.objects].numpy(), snext[near])
+    assert not off.next_disp[: off.objects].any()
+    torch.testing.assert_close(on.next_disp[on.objects:], off.next_disp[off.objects:])  # shapes as before
+    # the predictor's last layer starts at zero: an untrained model is "move with the nearest shape"
+    st = dataclasses.replace(ST, base_motion="nearest_shape")
+    follow, ours = rollout_follow_shape(ep), rollout(net(3), ep, st)
+    for (a, _), (b, _) in zip(follow, ours, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-5, rtol=0)
+    assert np.allclose(rollout(net(3), ep, ST)[-1][0], ep.frames[0][0])  # without it: nothing moves
+
+
+def test_base_motion_none_keeps_the_training_config_and_nearest_shape_changes_it(params, tmp_path):
+    ep = toy_episode(frames=5)
+    epochs = {s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")}
+    p, q = small_params(params, epochs=epochs), small_params(params, base_motion="nearest_shape", epochs=epochs)
+    plain, based = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "a.pt"), \
+        Trainer(q, "FluidCubeShake", [ep], [ep], tmp_path / "b.pt")  # fmt: skip
+    assert "base_motion" not in plain.config["dynamics"]  # the model of checkpoints made before the key
+    assert based.config["dynamics"]["base_motion"] == "nearest_shape"
+    assert based.st.base_motion == "nearest_shape" and plain.st.base_motion == "none"
+
+
 # --- the rigid constraint -------------------------------------------------------------
 def test_rigid_fit_recovers_a_known_motion_and_projects_to_an_exact_rigid_motion():
     rng = np.random.default_rng(3)
@@ -397,8 +426,10 @@ def test_displacement_history_is_newest_first_and_zero_before_the_start():
 
 
 # --- training -------------------------------------------------------------------------
-def small_params(params, rotation_augment: bool | None = None, **size):
+def small_params(params, rotation_augment: bool | None = None, base_motion: str = "none", **size):
     d = params.dynamics
+    # the toy box carries its points exactly: with the base motion an untrained model would be perfect
+    d = dataclasses.replace(d, base_motion={s: {**d.base_motion[s], "tiny": base_motion} for s in d.base_motion})
     if rotation_augment is not None:
         d = dataclasses.replace(d, rotation_augment={s: rotation_augment for s in d.rotation_augment})
     sizes = dict(d.sizes)

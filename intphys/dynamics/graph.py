@@ -65,7 +65,7 @@ class Graph:
 
     pos: torch.Tensor  # (N, 3) positions at t
     history: torch.Tensor  # (N, H, 3) past displacements, newest first (zeros without correspondence)
-    next_disp: torch.Tensor  # (N, 3) known displacement to t+1 (shapes; zeros for objects)
+    next_disp: torch.Tensor  # (N, 3) known displacement to t+1 (shapes), prior one (objects; zeros without one)
     cls: torch.Tensor  # (N,) node class
     instance: torch.Tensor  # (N,) rigid body index, -1 otherwise
     receivers: torch.Tensor  # (E,)
@@ -79,13 +79,18 @@ class Graph:
 
 def build_graph(
     points: torch.Tensor, labels: np.ndarray, history: torch.Tensor, shape_pos: np.ndarray,
-    shape_history: np.ndarray, shape_next: np.ndarray, radius: float,
+    shape_history: np.ndarray, shape_next: np.ndarray, radius: float, base_motion: bool = False,
 ) -> Graph:  # fmt: skip
     """The graph of object points (P, 3) with contract ``labels`` (P,) and history
     (P, H, 3), and the shapes' points (M, 3) with their history (M, H, 3) and next
     displacement (M, 3); only shape points within ``radius`` of an object point enter.
+    With ``base_motion`` each object point's ``next_disp`` is that of the shape point
+    nearest it, at any distance (the container that carries it), else zero.
     Edges are found on the detached positions: the graph is not differentiated."""
     x = points.detach().cpu().numpy().astype(np.float64)
+    base = np.zeros((len(x), 3), np.float32)
+    if base_motion and len(x) and len(shape_pos):
+        base = shape_next[cKDTree(shape_pos.astype(np.float64)).query(x)[1]].astype(np.float32)
     rec, snd = radius_edges(x, radius)
     oi, sj = cross_edges(x, shape_pos.astype(np.float64), radius)
     used, sj = np.unique(sj, return_inverse=True)
@@ -99,7 +104,7 @@ def build_graph(
     return Graph(
         pos=torch.cat([points, torch.as_tensor(shape_pos[used], dtype=dt, device=dev)]),
         history=torch.cat([history, torch.as_tensor(shape_history[used], dtype=dt, device=dev)]),
-        next_disp=torch.cat([torch.zeros(p, 3, dtype=dt, device=dev),
+        next_disp=torch.cat([torch.as_tensor(base, dtype=dt, device=dev),
                              torch.as_tensor(shape_next[used], dtype=dt, device=dev)]),  # fmt: skip
         cls=torch.as_tensor(np.concatenate([obj_cls, np.full(m, SHAPE_CLASS)]), device=dev),
         instance=torch.as_tensor(np.concatenate([inst, np.full(m, -1)]), device=dev),

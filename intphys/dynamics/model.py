@@ -179,8 +179,10 @@ class DynamicsNet(nn.Module):
         return self._predict(g, self.norm.displacement_inverse(self.predictor(h)))
 
     def _predict(self, g: Graph, disp: torch.Tensor) -> torch.Tensor:
+        # shapes take their known step; objects the network's on top of their prior one
+        # (zero unless base_motion: then an untrained model moves them with their nearest shape)
         shape = (g.cls == SHAPE_CLASS)[:, None]
-        disp = torch.where(shape, g.next_disp, disp)
+        disp = torch.where(shape, g.next_disp, disp + g.next_disp)
         return rigid_project(g.pos, disp, g.instance)
 
 

@@ -67,6 +67,8 @@ class StepSettings:
     centroid_weight: float = 0.0
     turns: int = 1
     """Frame average of each step (``DynamicsNet.forward``); training always steps with 1."""
+    base_motion: str = "none"
+    """``nearest_shape``: object points start from their nearest shape point's known step."""
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
@@ -75,7 +77,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
                         d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale],
-                        d.frame_average[scene][p.scale])  # fmt: skip
+                        d.frame_average[scene][p.scale], d.base_motion[scene][p.scale])  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
@@ -88,6 +90,9 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["centroid_weight"] = d["centroid_weight"][scene][p.scale]
     d["shape_spacing"] = d["shape_spacing"][p.scale]
     d["rotation_augment"] = d["rotation_augment"][scene]
+    d["base_motion"] = d["base_motion"][scene][p.scale]
+    if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
+        d.pop("base_motion")
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
@@ -135,7 +140,8 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
     graphs = []
     for s, ep, t in zip(states, episodes, times, strict=True):
         spos, shist, snext = ep.shape_state(t, st.history, st.shape_spacing)
-        graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius))
+        graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius,
+                                  st.base_motion == "nearest_shape"))  # fmt: skip
     batch, slices = batch_graphs(graphs)
     disp = model(batch, st.turns)
     out = []

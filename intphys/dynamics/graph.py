@@ -49,11 +49,12 @@ def radius_edges_naive(x: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]
     return np.array(rec, np.int64), np.array(snd, np.int64)
 
 
-def cross_edges(x: np.ndarray, y: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-    """(i, j) of every point i of x and j of y at distance <= r."""
+def cross_edges(x: np.ndarray, y: np.ndarray, r: float, tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) of every point i of x and j of y at distance <= r; ``tree``: y's KD-tree,
+    where the caller has built it already."""
     if len(x) == 0 or len(y) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    near = cKDTree(y).query_ball_point(x, r)
+    near = (tree if tree is not None else cKDTree(y)).query_ball_point(x, r)
     i = np.repeat(np.arange(len(x)), [len(n) for n in near])
     j = np.fromiter((k for n in near for k in n), np.int64, count=len(i))
     return i.astype(np.int64), j
@@ -87,12 +88,13 @@ def build_graph(
     With ``base_motion`` each object point's ``next_disp`` is that of the shape point
     nearest it, at any distance (the container that carries it), else zero.
     Edges are found on the detached positions: the graph is not differentiated."""
-    x = points.detach().cpu().numpy().astype(np.float64)
+    x, y = points.detach().cpu().numpy().astype(np.float64), shape_pos.astype(np.float64)
+    tree = cKDTree(y) if len(x) and len(y) else None  # one tree for the edges and the base motion
     base = np.zeros((len(x), 3), np.float32)
-    if base_motion and len(x) and len(shape_pos):
-        base = shape_next[cKDTree(shape_pos.astype(np.float64)).query(x)[1]].astype(np.float32)
+    if base_motion and tree is not None:
+        base = shape_next[tree.query(x)[1]].astype(np.float32)
     rec, snd = radius_edges(x, radius)
-    oi, sj = cross_edges(x, shape_pos.astype(np.float64), radius)
+    oi, sj = cross_edges(x, y, radius, tree)
     used, sj = np.unique(sj, return_inverse=True)
     p = len(points)
     receivers = np.concatenate([rec, oi])

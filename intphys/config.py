@@ -708,16 +708,14 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        _require(self.base_motion, SCENES, f"{key}.base_motion")
-        for scene in SCENES:
-            _require(self.base_motion[scene], scales, f"{key}.base_motion.{scene}")
+        # per scene and scale; base_motion's values are checked by its type (the loader)
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
-                            ("frame_average", _positive)):  # fmt: skip
+                            ("frame_average", _positive), ("base_motion", None)):  # fmt: skip
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:
                 _require(table[scene], scales, f"{key}.{name}.{scene}")
-                for scale in scales:
+                for scale in scales if check is not None else ():
                     check(table[scene][scale], f"{key}.{name}.{scene}.{scale}")
 
 

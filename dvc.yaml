@@ -74,6 +74,7 @@ stages:
         - intphys/cli.py
         - intphys/config.py
         - intphys/labels.py
+        - intphys/runtime.py
         - intphys/io
         - intphys/perception
         - intphys/render

@@ -9,7 +9,13 @@ radiance field's MLP against this machine's float32 matrix-multiply rate.
 - a whole training step (encoder, projection and sampling, MLP, compositing, losses,
   backward, Adam) on a synthetic batch, as rays per second.
 
-    python benchmarks/bench_perception.py [--scale default] [--threads 2] [--repeat 5]
+The matmul rate of this shared machine drifts by half within minutes, so the two are
+measured in alternating rounds and the fraction is the median of the rounds' ratios
+(each round: the best of 3 bursts of products, then the best of 2 MLP passes), with its
+range. The allocator is tuned as the training stage tunes it (``--default-allocator``:
+glibc's defaults).
+
+    python benchmarks/bench_perception.py [--scale default] [--threads 2] [--rounds 9] [--repeat 5]
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from intphys.perception.data import Batch  # noqa: E402
 from intphys.perception.model import N_LABELS, build_model, positional_encoding  # noqa: E402
 from intphys.perception.train import batch_loss  # noqa: E402
 from intphys.render.cameras import camera_rig  # noqa: E402
+from intphys.runtime import tune_allocator  # noqa: E402
 
 
 def matmul_gflops(repeat: int) -> float:
@@ -78,9 +85,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scale", default="default")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=9, help="alternating rounds of products and MLP passes")
+    ap.add_argument("--repeat", type=int, default=5, help="timed training steps")
+    ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    tuned = not args.default_allocator and tune_allocator(mmap=False)  # as stages/train_perception.py
     p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
     p = dataclasses.replace(p, scale=args.scale)
     size, per = p.perception.sizes[args.scale], p.perception
@@ -89,9 +99,13 @@ def main() -> None:
     model = build_model(size, per, "FluidCubeShake")
     views = len(per.input_views)
     points = size.batch_frames * size.rays_per_frame * size.samples_per_ray
-    peak = matmul_gflops(args.repeat)
     flops = 3 * mlp_flops(model, points, views)
-    mlp_s = time_mlp(model, points, views, args.repeat)
+    time_mlp(model, points, views, 1)  # warm-up
+    peaks, rates = [], []
+    for _ in range(args.rounds):
+        peaks.append(matmul_gflops(3))
+        rates.append(flops / time_mlp(model, points, views, 2) / 1e9)
+    ratios = [r / q for r, q in zip(rates, peaks, strict=True)]
 
     w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], p.render.views, image))
     rng = np.random.default_rng(0)
@@ -121,12 +135,16 @@ def main() -> None:
     report = {
         "scale": args.scale,
         "threads": args.threads,
+        "allocator": "tuned" if tuned else "glibc defaults",
         "model": {"width": size.width, "blocks": size.blocks, "combine_block": size.combine_block,
                   "input_views": views, "image": image},  # fmt: skip
         "points_per_step": points,
-        "matmul_gflops": round(peak, 1),
-        "mlp_gflops": round(flops / mlp_s / 1e9, 1),
-        "mlp_fraction_of_matmul": round(flops / mlp_s / 1e9 / peak, 3),
+        "rounds": args.rounds,
+        "matmul_gflops_median": round(statistics.median(peaks), 1),
+        "matmul_gflops_range": [round(min(peaks), 1), round(max(peaks), 1)],
+        "mlp_gflops_median": round(statistics.median(rates), 1),
+        "mlp_fraction_of_matmul": round(statistics.median(ratios), 3),
+        "mlp_fraction_range": [round(min(ratios), 3), round(max(ratios), 3)],
         "train_step_s": round(step_s, 3),
         "train_rays_per_s": round(b * r / step_s, 1),
     }

@@ -24,6 +24,7 @@ from intphys.perception.evaluate import eval_refs, evaluate_split, mean_images, 
 from intphys.perception.live import TrainingLog  # noqa: E402
 from intphys.perception.train import Trainer, TrainingError  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
+from intphys.runtime import tune_allocator  # noqa: E402
 
 log = logging.getLogger("train_perception")
 
@@ -52,6 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     device = "cuda" if pp.device == "cuda" or (pp.device == "auto" and torch.cuda.is_available()) else "cpu"
     log.info("%s: training on %s", args.scene, device)
     torch.set_num_threads(pp.threads)
+    tune_allocator(mmap=False)  # the activations' page faults (intphys/runtime.py); results unchanged
     interrupt_on_sigterm()
 
     splits = split_trajectories(root)

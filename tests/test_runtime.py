@@ -1,0 +1,40 @@
+"""The allocator settings of intphys/runtime.py: where memory comes from, nothing else."""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+REUSE = """
+import resource, sys, torch
+from intphys.runtime import tune_allocator
+assert tune_allocator(mmap={mmap})
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = torch.ones(128 << 18)  # 128 MiB, above glibc's 32 MiB ceiling on the mmap threshold
+del a
+f0 = faults()
+b = torch.ones(64 << 18)
+print(faults() - f0)
+"""
+
+
+def refault(mmap: bool) -> int:
+    """Page faults of filling a 64 MiB block after freeing a 128 MiB one, in a fresh
+    process (the settings are process-wide)."""
+    out = subprocess.run([sys.executable, "-c", REUSE.format(mmap=mmap)], cwd=ROOT, capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    return int(out.stdout.split()[-1])
+
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"), reason="glibc only")
+def test_no_mmap_keeps_blocks_above_32_mib():
+    mapped, kept = refault(True), refault(False)
+    assert mapped > 16_000 * 0.9  # every 4 KiB page of a fresh mapping faults once
+    assert kept < mapped / 10

@@ -8,8 +8,8 @@ blocks up to 32 MiB on the heap and never trimming below 1 GiB removes that, wit
 effect on any result: only where memory comes from changes. The perception stages'
 activations and feature maps reach 50 MB, above glibc's 32 MiB ceiling on that
 threshold, so they take ``mmap=False``: no block is mapped on its own at all (a
-100-step training with its evaluation: 24 million page faults -> 1 million, 129 s ->
-105 s, 3.8 -> 4.4 GB resident, the same weights).
+100-step training with its evaluation: 28 million page faults -> 1.7 million, 118 s ->
+101 s, all of it in the evaluation; the same weights; README, Perception).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 REUSE = """
-import resource, sys, torch
+import resource, torch
 from intphys.runtime import tune_allocator
 assert tune_allocator(mmap={mmap})
 def faults():

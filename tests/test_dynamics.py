@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import platform
-import sys
 
 import numpy as np
 import pytest
@@ -41,7 +39,6 @@ from intphys.metrics.pointsets import (
     spacing_loss,
     spacing_loss_naive,
 )
-from intphys.runtime import tune_allocator
 
 ST = StepSettings(history=2, radius=0.35, d_min=0.08, spacing_weight=10.0, rollout_steps=2, supervision="points")
 
@@ -153,10 +150,6 @@ def test_forward_equals_algorithm_1_written_out_values_and_gradients():
     grads = [torch.autograd.grad(out.square().sum(), [pos, *m.parameters()]) for out in (fast, naive)]
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
-
-
-def test_tune_allocator_takes_effect_on_glibc():
-    assert tune_allocator() == (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc")
 
 
 def test_translation_invariance():

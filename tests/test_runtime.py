@@ -9,7 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from intphys.runtime import tune_allocator
+
 ROOT = Path(__file__).resolve().parents[1]
+GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
 REUSE = """
 import resource, torch
@@ -33,7 +36,11 @@ def refault(mmap: bool) -> int:
     return int(out.stdout.split()[-1])
 
 
-@pytest.mark.skipif(not (sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"), reason="glibc only")
+def test_tune_allocator_takes_effect_on_glibc():
+    assert tune_allocator() == GLIBC
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc only")
 def test_no_mmap_keeps_blocks_above_32_mib():
     mapped, kept = refault(True), refault(False)
     assert mapped > 16_000 * 0.9  # every 4 KiB page of a fresh mapping faults once

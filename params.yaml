@@ -196,9 +196,13 @@ perception:
 points:
   workers: 2
   threads_per_worker: 1
-  occupancy_threshold: {tiny: 0.3, default: 0.5, paper: 0.99}  # 1 - exp(-sigma delta) of a kept cell (paper: 0.99; see README)
+  occupancy_threshold:              # 1 - exp(-sigma delta) of a kept cell (paper: 0.99); GranularPush lower:
+    FluidPour: {tiny: 0.3, default: 0.5, paper: 0.99}       #   the field's occupancy fades towards the
+    FluidCubeShake: {tiny: 0.3, default: 0.5, paper: 0.99}  #   pile's top (README, chosen of 0.3, 0.4, 0.5)
+    GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}
   coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
-  coarse_occupancy: 0.5             # blocks denser than this (and their neighbours) are queried in full
+  coarse_occupancy: 0.5             # blocks denser than this or the threshold, if lower (and their
+                                    #   neighbours), are queried in full
   min_points: 8                     # per object, after farthest point sampling
   chunk: 16384                      # points per query of the field
   cube_labels: masks                # which cube a cube cell is: head (the field's label head) | masks (the

@@ -552,14 +552,16 @@ class PointsParams:
     """Processes, one trajectory at a time each."""
     threads_per_worker: int
     """torch CPU threads per worker."""
-    occupancy_threshold: dict[ScaleName, float]
+    occupancy_threshold: dict[SceneName, dict[ScaleName, float]]
     """A cell is kept when 1 - exp(-sigma * delta) exceeds this (paper: 0.99); per scale,
-    since the tiny scale's few training steps leave a nearly transparent field."""
+    since the tiny scale's few training steps leave a nearly transparent field, and per
+    scene, since the default field's occupancy fades towards the top of the granular pile
+    (README)."""
     coarse_factor: int
     """Cells per block (along each axis) of the coarse pass; 1: query every hull cell."""
     coarse_occupancy: float
     """A block (and its neighbours) is queried in full when the occupancy at its centre,
-    at the fine cell size, exceeds this."""
+    at the fine cell size, exceeds this or the scene's threshold, whichever is lower."""
     min_points: int
     """Each object keeps at least this many points (or all it has)."""
     chunk: int
@@ -583,15 +585,11 @@ class PointsParams:
             _positive(getattr(self, name), f"{key}.{name}")
         if not 0 < self.coarse_occupancy < 1:
             raise ConfigError(f"{key}.coarse_occupancy: expected a number in (0, 1), got {self.coarse_occupancy}")
-        _require(self.occupancy_threshold, typing.get_args(ScaleName), f"{key}.occupancy_threshold")
-        for scale, t in self.occupancy_threshold.items():
-            if not 0 < t < 1:
-                raise ConfigError(f"{key}.occupancy_threshold.{scale}: expected a number in (0, 1), got {t}")
         _positive(self.preview.frames, f"{key}.preview.frames")
         if self.preview.trajectory < 0:
             raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
         scales = typing.get_args(ScaleName)
-        for name in ("regions", "grid", "fps_ratio"):
+        for name in ("regions", "grid", "fps_ratio", "occupancy_threshold"):
             _require(getattr(self, name), SCENES, f"{key}.{name}")
         for scene in SCENES:
             b = self.regions[scene]
@@ -600,7 +598,12 @@ class PointsParams:
                 raise ConfigError(f"{key}.regions.{scene}: expected {want}, got {list(b)}")
             _require(self.grid[scene], scales, f"{key}.grid.{scene}")
             _require(self.fps_ratio[scene], scales, f"{key}.fps_ratio.{scene}")
+            _require(self.occupancy_threshold[scene], scales, f"{key}.occupancy_threshold.{scene}")
             for scale in scales:
+                t = self.occupancy_threshold[scene][scale]
+                if not 0 < t < 1:
+                    name = f"{key}.occupancy_threshold.{scene}.{scale}"
+                    raise ConfigError(f"{name}: expected a number in (0, 1), got {t}")
                 for n in self.grid[scene][scale]:
                     _positive(n, f"{key}.grid.{scene}.{scale}")
                 r = self.fps_ratio[scene][scale]

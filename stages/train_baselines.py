@@ -25,7 +25,7 @@ from intphys.config import SCENES  # noqa: E402
 from intphys.dynamics.data import load_episodes  # noqa: E402
 from intphys.dynamics.evaluate import write_curves_csv  # noqa: E402
 from intphys.io.sim import open_sim, trajectory_ids  # noqa: E402
-from intphys.io.stores import atomic_store  # noqa: E402
+from intphys.io.stores import atomic_store, store_digest  # noqa: E402
 from intphys.perception.data import FrameSource, split_trajectories, train_val_frames  # noqa: E402
 from intphys.perception.evaluate import eval_refs, evaluate_split, mean_images, write_grid  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
@@ -82,10 +82,11 @@ def main(argv: list[str] | None = None) -> None:
     samples = bp.sizes[p.scale].samples_per_ray
     metrics: dict = {}
     grid = []
+    data = {"render": store_digest(args.render), "sim": store_digest(args.sim)}
     for name in MODELS:
         ckpt, live = Path(args.checkpoints) / f"{name}.pt", Path(args.live) / name
         trainer = Trainer(p, args.scene, name, train_src, train_frames, val_frames,
-                          {t: actions[t] for t in splits["train"]}, w2c, K, ckpt, device=device)  # fmt: skip
+                          {t: actions[t] for t in splits["train"]}, w2c, K, ckpt, device=device, data=data)  # fmt: skip
         try:
             resumed = trainer.resume()
         except TrainingError as e:

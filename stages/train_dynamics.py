@@ -24,7 +24,7 @@ from intphys.dynamics.data import load_episodes, tracked_particles  # noqa: E402
 from intphys.dynamics.evaluate import evaluate_split, write_curves_csv, write_rollout_gif  # noqa: E402
 from intphys.dynamics.train import Trainer, TrainingError, step_settings  # noqa: E402
 from intphys.io.sim import open_sim, trajectory_ids  # noqa: E402
-from intphys.io.stores import atomic_store  # noqa: E402
+from intphys.io.stores import atomic_store, store_digest  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     ckpt, live = Path(args.checkpoint), Path(args.live)
     try:
         spacing_weight = 0.0 if args.ablation == "no_spacing" else None
-        trainer = Trainer(p, args.scene, train, val, ckpt, spacing_weight=spacing_weight, device=device)
+        data = {"points": store_digest(args.points), "sim": store_digest(args.sim)}
+        trainer = Trainer(p, args.scene, train, val, ckpt, spacing_weight=spacing_weight, device=device, data=data)
         resumed = trainer.resume()
     except TrainingError as e:
         log.error("%s", e)

@@ -19,6 +19,7 @@ from tqdm import tqdm  # noqa: E402
 
 from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
 from intphys.config import SCENES  # noqa: E402
+from intphys.io.stores import store_digest  # noqa: E402
 from intphys.perception.data import FrameSource, split_trajectories, train_val_frames  # noqa: E402
 from intphys.perception.evaluate import eval_refs, evaluate_split, mean_images, write_grid  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> None:
     train_frames, val_frames = train_val_frames(splits["train"], train_src.frames, pp.val_frame_stride)
     ckpt = Path(args.checkpoint)
     live = Path(args.live)
-    trainer = Trainer(p, args.scene, train_src, train_frames, val_frames, w2c, K, ckpt, device=device)
+    trainer = Trainer(p, args.scene, train_src, train_frames, val_frames, w2c, K, ckpt, device=device,
+                      data={"render": store_digest(args.render)})
     try:
         resumed = trainer.resume()
     except TrainingError as e:

@@ -471,6 +471,16 @@ def test_changed_config_refuses_to_resume(params, tmp_path):
         Trainer(q, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt").resume()
 
 
+def test_a_checkpoint_trained_on_other_data_refuses_to_resume(params, tmp_path):
+    # the params can be unchanged while an input store is not (GranularPush's new threshold)
+    ep = toy_episode(frames=4)
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt", data={"points": "a", "sim": "s"}).run()
+    with pytest.raises(TrainingError, match=r"trained on other data \(the points store changed\)"):
+        Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt", data={"points": "b", "sim": "s"}).resume()
+    assert Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "c.pt", data={"points": "a", "sim": "s"}).resume()
+
+
 def test_nan_guard_names_the_step_and_keeps_the_checkpoint(params, tmp_path):
     ep = toy_episode(frames=6)
     p = small_params(params, epochs={s: 3 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},

@@ -15,7 +15,7 @@ import pytest
 import zarr
 from ruamel.yaml import YAML
 
-from intphys.io.stores import StoreError, open_store
+from intphys.io.stores import StoreError, atomic_store, open_store, store_digest, write_array
 from intphys.sim.store import open_sim, read_trajectory
 
 from .conftest import REPO
@@ -212,3 +212,19 @@ def test_metrics_written(stores):
     assert s["trajectories"] == 4 and s["non_finite"] == 0 and s["max_particles_in_walls"] == 0
     assert s["max_rigidity_error"] < 0.01
     assert os.path.getsize(stores["serial"].parent / f"{SCENE}.json") > 0
+
+
+def test_store_digest_follows_the_values_not_the_chunks(tmp_path):
+    data = np.arange(60, dtype=np.float32).reshape(20, 3)
+
+    def store(name, values, chunks, attrs=None):
+        with atomic_store(tmp_path / name, "FluidPour", attrs) as root:
+            write_array(root.create_group("000001"), "x", values, chunks=chunks)
+        return store_digest(tmp_path / name)
+
+    base = store("a.zarr", data, (20, 3))
+    assert store("b.zarr", data, (7, 3)) == base  # chunking and compression are not content
+    changed = data.copy()
+    changed[13, 1] += 1
+    assert store("c.zarr", changed, (20, 3)) != base
+    assert store("d.zarr", data, (20, 3), {"occupancy_threshold": 0.3}) != base

@@ -119,6 +119,8 @@ class Trainer:
     checkpoint: Path
     on_log: Callable[[int, dict[str, float]], None] | None = None
     device: str = "cpu"
+    data: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Store role -> ``store_digest`` of the stores it trains on; a resume checks them."""
 
     def __post_init__(self) -> None:
         p = self.params
@@ -175,12 +177,13 @@ class Trainer:
         return {"config": self.config, "step": self.step, "best_val": self.best_val, "best_dyn_val": self.best_dyn_val,
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "dyn_optimizer": self.dyn_optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "dyn_scheduler": self.dyn_scheduler.state_dict(), "rng": rng_state(self.rng, self.gen)}  # fmt: skip
+                "dyn_scheduler": self.dyn_scheduler.state_dict(), "rng": rng_state(self.rng, self.gen),
+                "data": self.data}  # fmt: skip
 
     def resume(self) -> bool:
         if not self.checkpoint.exists():
             return False
-        state = load_matching(self.checkpoint, self.config)
+        state = load_matching(self.checkpoint, self.config, self.data)
         self.model.load_state_dict(state["model"])
         for name in ("optimizer", "dyn_optimizer", "scheduler", "dyn_scheduler"):
             getattr(self, name).load_state_dict(state[name])

@@ -213,6 +213,8 @@ class Trainer:
     spacing_weight: float | None = None
     on_log: Callable[[int, dict[str, float]], None] | None = None
     device: str = "cpu"
+    data: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Store role -> ``store_digest`` of the stores it trains on; a resume checks them."""
 
     def __post_init__(self) -> None:
         p = self.params
@@ -245,12 +247,12 @@ class Trainer:
         return {"config": self.config, "step": self.step, "best_val": self.best_val,
                 "displacement_scale": float(self.model.norm.displacement_scale), "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                "rng": rng_state(self.rng, self.gen)}  # fmt: skip
+                "rng": rng_state(self.rng, self.gen), "data": self.data}  # fmt: skip
 
     def resume(self) -> bool:
         if not self.checkpoint.exists():
             return False
-        state = load_matching(self.checkpoint, self.config)
+        state = load_matching(self.checkpoint, self.config, self.data)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])

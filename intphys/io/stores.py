@@ -9,6 +9,8 @@ and ``format_version`` before trusting anything in a store.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import logging
 import os
 import shutil
@@ -102,3 +104,26 @@ def write_array(
         name, shape=data.shape, dtype=data.dtype, chunks=chunks or data.shape or (1,), shards=shards, overwrite=False
     )
     arr[...] = data
+
+
+def store_digest(path: str | Path) -> str:
+    """SHA-256 of a complete store's content: every array's path, dtype, shape and decoded
+    values, and the root attributes but ``complete``. Independent of compression and chunk
+    files, so it names the data a model was trained on."""
+    root = open_store(path)
+    h = hashlib.sha256()
+    attrs = {k: v for k, v in root.attrs.asdict().items() if k != "complete"}
+    h.update(json.dumps(attrs, sort_keys=True).encode())
+
+    def walk(group: zarr.Group, prefix: str) -> None:
+        for name in sorted(group.array_keys()):
+            arr = group[name]
+            h.update(f"{prefix}{name}|{arr.dtype}|{arr.shape}".encode())
+            rows = max(1, (1 << 24) // max(1, arr.nbytes // max(1, arr.shape[0] if arr.shape else 1)))
+            for i in range(0, arr.shape[0] if arr.shape else 1, rows):  # 16 MiB slices: bounded memory
+                h.update(np.ascontiguousarray(arr[i:i + rows] if arr.shape else arr[...]).tobytes())
+        for name in sorted(group.group_keys()):
+            walk(group[name], f"{prefix}{name}/")
+
+    walk(root, "")
+    return h.hexdigest()

@@ -155,13 +155,22 @@ def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def load_matching(path: Path, config: dict) -> dict:
-    """A checkpoint's state, refused (naming the keys) when made under another config."""
+def load_matching(path: Path, config: dict, data: dict[str, str] | None = None) -> dict:
+    """A checkpoint's state, refused (naming the keys) when made under another config, or,
+    given ``data`` (store role -> ``store_digest``), when trained on other data: a persisted
+    checkpoint outlives the stores it was trained on, and DVC reruns a stage whose input
+    store changed even when its params did not."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     diff = config_diff(state["config"], config)
     if diff:
         raise TrainingError(f"{path}: made with other values of {', '.join(diff)}; "
                             "delete it to train from scratch with the new params")  # fmt: skip
+    if data is not None:
+        had = state.get("data", {})
+        changed = sorted(k for k in set(had) | set(data) if had.get(k) != data.get(k))
+        if changed:
+            raise TrainingError(f"{path}: trained on other data (the {', '.join(changed)} store changed); "
+                                "delete it to train from scratch on the new data")  # fmt: skip
     return state
 
 
@@ -197,6 +206,8 @@ class Trainer:
     checkpoint: Path
     on_log: Callable[[int, dict[str, float]], None] | None = None
     device: str = "cpu"
+    data: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Store role -> ``store_digest`` of the stores it trains on; a resume checks them."""
 
     def __post_init__(self) -> None:
         p = self.params
@@ -244,13 +255,14 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "rng": rng_state(self.rng, self.gen),
+            "data": self.data,
         }
 
     def resume(self) -> bool:
         """Load the checkpoint if there is one; refuse one made under another config."""
         if not self.checkpoint.exists():
             return False
-        state = load_matching(self.checkpoint, self.config)
+        state = load_matching(self.checkpoint, self.config, self.data)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])

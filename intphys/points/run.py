@@ -23,11 +23,13 @@ class CheckpointError(RuntimeError):
 
 def extract_settings(p: Params, scene: str) -> ExtractSettings:
     pt = p.points
+    threshold = pt.occupancy_threshold[scene][p.scale]
     return ExtractSettings(
         grid=Grid(tuple(pt.regions[scene]), tuple(pt.grid[scene][p.scale])),
-        threshold=pt.occupancy_threshold[p.scale],
+        threshold=threshold,
         coarse_factor=pt.coarse_factor,
-        coarse_occupancy=pt.coarse_occupancy,
+        # A coarse bar above the keep bar would skip blocks whose cells the fine pass keeps.
+        coarse_occupancy=min(pt.coarse_occupancy, threshold),
         fps_ratio=pt.fps_ratio[scene][p.scale],
         min_points=pt.min_points,
         chunk=pt.chunk,

@@ -200,6 +200,7 @@ points:
     FluidPour: {tiny: 0.3, default: 0.5, paper: 0.99}       #   the field's occupancy fades towards the
     FluidCubeShake: {tiny: 0.3, default: 0.5, paper: 0.99}  #   pile's top (README, chosen of 0.3, 0.4, 0.5)
     GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}
+  cube_threshold: {tiny: 0.3, default: 0.4, paper: 0.99}  # cube cells' bar instead (scenes with cubes; README)
   coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
   coarse_occupancy: 0.5             # blocks denser than this or the threshold, if lower (and their
                                     #   neighbours), are queried in full

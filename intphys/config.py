@@ -557,6 +557,9 @@ class PointsParams:
     since the tiny scale's few training steps leave a nearly transparent field, and per
     scene, since the default field's occupancy fades towards the top of the granular pile
     (README)."""
+    cube_threshold: dict[ScaleName, float]
+    """A cell the label head calls a cube is kept above this instead (scenes with cubes):
+    the field under-fills a small cube half hidden by water (README)."""
     coarse_factor: int
     """Cells per block (along each axis) of the coarse pass; 1: query every hull cell."""
     coarse_occupancy: float
@@ -585,6 +588,10 @@ class PointsParams:
             _positive(getattr(self, name), f"{key}.{name}")
         if not 0 < self.coarse_occupancy < 1:
             raise ConfigError(f"{key}.coarse_occupancy: expected a number in (0, 1), got {self.coarse_occupancy}")
+        _require(self.cube_threshold, typing.get_args(ScaleName), f"{key}.cube_threshold")
+        for scale, t in self.cube_threshold.items():
+            if not 0 < t < 1:
+                raise ConfigError(f"{key}.cube_threshold.{scale}: expected a number in (0, 1), got {t}")
         _positive(self.preview.frames, f"{key}.preview.frames")
         if self.preview.trajectory < 0:
             raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")

@@ -70,7 +70,8 @@ def _extract_one(traj_id: str):
     for f, (pts, labels) in enumerate(frames):
         frame_distances(pts, labels, truth[f], lab, spacing, dist)
     cubes = sorted(int(v) for v in np.unique(lab) if v >= CUBE0)
-    return dict(g.attrs), frames, stats, dist, cube_stability(frames, cubes), truth, lab
+    shown = g["mask"][:, list(w["p"].perception.input_views)]
+    return dict(g.attrs), frames, stats, dist, cube_stability(frames, cubes, shown), truth, lab
 
 
 def _merge(total: Distances, d: Distances) -> None:
@@ -157,6 +158,7 @@ def main(argv: list[str] | None = None) -> None:
             "min_over_median_min": float(np.min([s["min_over_median"] for s in v])),
             "max_over_median_max": float(np.max([s["max_over_median"] for s in v])),
             "frames_without_points": int(np.sum([s["frames_without_points"] for s in v])),
+            "frames_without_points_while_shown": int(np.sum([s["frames_without_points_while_shown"] for s in v])),
             "trajectories": len(v),
         }
         for name, v in sorted(cubes.items())

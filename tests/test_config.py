@@ -515,6 +515,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
         ),
         (
+            "points.cube_threshold.tiny",
+            0.0,
+            "points.cube_threshold.tiny: expected a number in (0, 1), got 0.0",
+        ),
+        (
             "points.occupancy_threshold.GranularPush.default",
             1.0,
             "points.occupancy_threshold.GranularPush.default: expected a number in (0, 1), got 1.0",
@@ -661,6 +666,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("dynamics.base_motion", "dynamics.base_motion: missing"),
         ("points.cube_labels", "points.cube_labels: missing (expected one of 'head', 'masks')"),
         ("points.occupancy_threshold.GranularPush", "points.occupancy_threshold.GranularPush: missing"),
+        ("points.cube_threshold.default", "points.cube_threshold.default: missing"),
         ("points.occupancy_threshold.FluidPour.paper", "points.occupancy_threshold.FluidPour.paper: missing"),
     ],
 )

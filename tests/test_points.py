@@ -22,6 +22,7 @@ from intphys.points.extract import (
     vote_cube_labels,
 )
 from intphys.points.fps import farthest_points, farthest_points_naive, sample_count
+from intphys.points.run import cube_stability, extract_settings
 from intphys.render.cameras import camera_rig
 
 from .conftest import REPO
@@ -33,8 +34,9 @@ class AnalyticField:
     """A field of known density and labels: ``regions`` is a list of (centre, radius,
     label); density ``sigma`` inside a ball, 0 outside."""
 
-    def __init__(self, regions, sigma=1e3):
+    def __init__(self, regions, sigma=1e3, sigmas=None):
         self.regions, self.sigma, self.calls = regions, sigma, 0
+        self.sigmas = sigmas or {}  # label -> its own density
 
     def query(self, feats, w2c, K, image_size, x):
         self.calls += x.shape[1]
@@ -43,7 +45,7 @@ class AnalyticField:
         logits[..., 0] = 0.0
         for centre, radius, label in self.regions:
             inside = (x - torch.tensor(centre, dtype=x.dtype)).norm(dim=-1) <= radius
-            sigma[inside] = self.sigma
+            sigma[inside] = self.sigmas.get(label, self.sigma)
             cls = int(label_to_class(torch.tensor(label)))
             logits[inside] = -10.0
             logits[..., cls][inside] = 10.0
@@ -146,6 +148,42 @@ def test_labels_come_from_the_field_and_shapes_and_background_are_dropped():
     assert len(cube) and (np.linalg.norm(cube - (-0.6, 0.6, 0.3), axis=1) <= 0.15 + 0.1).all()
     fluid = pts[labels == FLUID]
     assert (np.linalg.norm(fluid - CENTRE, axis=1) <= RADIUS + 0.1).all()
+
+
+def test_cube_cells_are_kept_above_their_own_bar_and_nothing_else_changes():
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID), ((-0.6, 0.6, 0.3), 0.2, cube_label(0))]
+    masks = silhouettes(w2c, K, 48, regions)
+    st = dataclasses.replace(settings(), threshold=0.5)
+    faint = -np.log(1 - 0.45) / st.grid.delta  # the cube's occupancy: 0.45
+    field = AnalyticField(regions, sigmas={cube_label(0): faint})
+    pts, labels, _ = extract_frame(field, torch.zeros(1), w2c, K, masks, (48, 48), st)
+    assert set(np.unique(labels)) == {FLUID}  # under the scene's bar the cube vanishes
+    low = dataclasses.replace(st, cube_threshold=0.4)
+    pts2, labels2, _ = extract_frame(field, torch.zeros(1), w2c, K, masks, (48, 48), low)
+    cube = pts2[labels2 == cube_label(0)]
+    assert len(cube) and (np.linalg.norm(cube - (-0.6, 0.6, 0.3), axis=1) <= 0.2 + 0.1).all()
+    np.testing.assert_array_equal(pts2[labels2 == FLUID], pts[labels == FLUID])
+
+
+def test_cube_stability_counts_the_frames_a_shown_cube_has_no_point():
+    c = cube_label(0)
+    frames = [(np.zeros((n, 3)), np.full(n, c, np.uint8)) for n in (8, 0, 0, 8)]
+    masks = np.zeros((4, 2, 8, 8), np.uint8)
+    masks[1, 1, :4, :3] = c  # frame 1: 12 pixels in one view, shown; frame 2: 9, hidden
+    masks[2, 0, :3, :3] = c
+    s = cube_stability(frames, [c], masks)[c]
+    assert s["frames_without_points"] == 2 and s["frames_without_points_while_shown"] == 1
+    assert "frames_without_points_while_shown" not in cube_stability(frames, [c])[c]
+
+
+def test_the_cube_bar_applies_to_scenes_with_cubes_and_bounds_the_coarse_pass():
+    p = load_params(REPO / "params.yaml")
+    pt = p.points
+    shake, push = extract_settings(p, "FluidCubeShake"), extract_settings(p, "GranularPush")
+    assert shake.cube_threshold == pt.cube_threshold[p.scale]
+    assert shake.coarse_occupancy == min(pt.coarse_occupancy, shake.threshold, shake.cube_threshold)
+    assert push.cube_threshold == push.threshold == pt.occupancy_threshold["GranularPush"][p.scale]
 
 
 def test_cube_cells_take_the_cube_the_masks_show_ties_and_unseen_keep_the_fields_label():

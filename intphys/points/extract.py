@@ -151,6 +151,8 @@ class ExtractSettings:
     """Points per query of the field."""
     cube_votes: bool = False
     """Cube cells take their instance from the masks' vote (``vote_cube_labels``)."""
+    cube_threshold: float | None = None
+    """Occupancy a kept cube cell exceeds; None: ``threshold``."""
 
 
 def candidate_cells(
@@ -189,7 +191,8 @@ def extract_frame(
     idx = candidate_cells(model, feats, w2c_t, K_t, image_size, w2c, K, masks, st)
     pts = st.grid.centres(idx)
     sigma, labels = query_field(model, feats, w2c_t, K_t, image_size, pts, st.chunk)
-    keep = (1.0 - np.exp(-sigma * st.grid.delta) > st.threshold) & (labels != BACKGROUND) & (labels != SHAPE)
+    bar = np.where(labels >= CUBE0, st.threshold if st.cube_threshold is None else st.cube_threshold, st.threshold)
+    keep = (1.0 - np.exp(-sigma * st.grid.delta) > bar) & (labels != BACKGROUND) & (labels != SHAPE)
     pts, labels = pts[keep], labels[keep]
     if st.cube_votes:
         labels = vote_cube_labels(pts, labels, w2c, K, masks)

@@ -24,12 +24,15 @@ class CheckpointError(RuntimeError):
 def extract_settings(p: Params, scene: str) -> ExtractSettings:
     pt = p.points
     threshold = pt.occupancy_threshold[scene][p.scale]
+    settings = getattr(p.scenes, scene).settings.values()
+    cube = pt.cube_threshold[p.scale] if any(getattr(s, "cubes", 0) for s in settings) else threshold
     return ExtractSettings(
         grid=Grid(tuple(pt.regions[scene]), tuple(pt.grid[scene][p.scale])),
         threshold=threshold,
+        cube_threshold=cube,
         coarse_factor=pt.coarse_factor,
-        # A coarse bar above the keep bar would skip blocks whose cells the fine pass keeps.
-        coarse_occupancy=min(pt.coarse_occupancy, threshold),
+        # A coarse bar above a keep bar would skip blocks whose cells the fine pass keeps.
+        coarse_occupancy=min(pt.coarse_occupancy, threshold, cube),
         fps_ratio=pt.fps_ratio[scene][p.scale],
         min_points=pt.min_points,
         chunk=pt.chunk,
@@ -106,9 +109,17 @@ def frame_distances(
         acc.t2e.setdefault(lab, []).append(float(cKDTree(e).query(t)[0].mean()) / spacing)
 
 
-def cube_stability(frames: list[tuple[np.ndarray, np.ndarray]], cubes: list[int]) -> dict[int, dict[str, float]]:
+SHOWN_PIXELS = 10
+"""A cube is shown in a frame when one input view's mask has this many of its pixels
+(about a 3 x 3 blob at 64 px): fewer, and no image-based extraction can be asked to find it."""
+
+
+def cube_stability(
+    frames: list[tuple[np.ndarray, np.ndarray]], cubes: list[int], masks: np.ndarray | None = None
+) -> dict[int, dict[str, float]]:  # fmt: skip
     """Per cube label: the coefficient of variation of its point count over the frames,
-    the smallest and largest count against the median, and the frames without a point."""
+    the smallest and largest count against the median, the frames without a point, and,
+    given the input views' ``masks`` (F, V, H, W), those of them where the cube is shown."""
     out = {}
     for lab in cubes:
         n = np.array([int((labels == lab).sum()) for _, labels in frames], float)
@@ -119,6 +130,9 @@ def cube_stability(frames: list[tuple[np.ndarray, np.ndarray]], cubes: list[int]
             "max_over_median": float(n.max() / med) if med > 0 else 1e9,
             "frames_without_points": int((n == 0).sum()),
         }
+        if masks is not None:
+            shown = ((masks == lab).sum((2, 3)) >= SHOWN_PIXELS).any(1)
+            out[lab]["frames_without_points_while_shown"] = int(((n == 0) & shown).sum())
     return out
 
 

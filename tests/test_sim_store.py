@@ -217,9 +217,11 @@ def test_metrics_written(stores):
 def test_store_digest_follows_the_values_not_the_chunks(tmp_path):
     data = np.arange(60, dtype=np.float32).reshape(20, 3)
 
-    def store(name, values, chunks, attrs=None):
+    def store(name, values, chunks, attrs=None, split="train"):
         with atomic_store(tmp_path / name, "FluidPour", attrs) as root:
-            write_array(root.create_group("000001"), "x", values, chunks=chunks)
+            g = root.create_group("000001")
+            g.attrs["split"] = split
+            write_array(g, "x", values, chunks=chunks)
         return store_digest(tmp_path / name)
 
     base = store("a.zarr", data, (20, 3))
@@ -228,3 +230,4 @@ def test_store_digest_follows_the_values_not_the_chunks(tmp_path):
     changed[13, 1] += 1
     assert store("c.zarr", changed, (20, 3)) != base
     assert store("d.zarr", data, (20, 3), {"occupancy_threshold": 0.3}) != base
+    assert store("e.zarr", data, (20, 3), split="test") != base  # a trajectory's attributes count too

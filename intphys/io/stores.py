@@ -107,21 +107,25 @@ def write_array(
 
 
 def store_digest(path: str | Path) -> str:
-    """SHA-256 of a complete store's content: every array's path, dtype, shape and decoded
-    values, and the root attributes but ``complete``. Independent of compression and chunk
-    files, so it names the data a model was trained on."""
+    """SHA-256 of a complete store's content: every group's attributes (the root's but
+    ``complete``) and every array's path, dtype, shape and decoded values. Independent of
+    compression and chunk files, so it names the data a model was trained on."""
     root = open_store(path)
     h = hashlib.sha256()
-    attrs = {k: v for k, v in root.attrs.asdict().items() if k != "complete"}
-    h.update(json.dumps(attrs, sort_keys=True).encode())
 
     def walk(group: zarr.Group, prefix: str) -> None:
+        attrs = {k: v for k, v in group.attrs.asdict().items() if not (prefix == "" and k == "complete")}
+        h.update(f"{prefix}|{json.dumps(attrs, sort_keys=True)}".encode())
         for name in sorted(group.array_keys()):
             arr = group[name]
             h.update(f"{prefix}{name}|{arr.dtype}|{arr.shape}".encode())
-            rows = max(1, (1 << 24) // max(1, arr.nbytes // max(1, arr.shape[0] if arr.shape else 1)))
-            for i in range(0, arr.shape[0] if arr.shape else 1, rows):  # 16 MiB slices: bounded memory
-                h.update(np.ascontiguousarray(arr[i:i + rows] if arr.shape else arr[...]).tobytes())
+            if arr.ndim == 0:
+                h.update(np.asarray(arr[...]).tobytes())
+                continue
+            row_bytes = max(1, arr.nbytes // max(1, arr.shape[0]))
+            rows = max(1, (1 << 24) // row_bytes)  # 16 MiB slices: bounded memory
+            for i in range(0, arr.shape[0], rows):
+                h.update(np.ascontiguousarray(arr[i : i + rows]).tobytes())
         for name in sorted(group.group_keys()):
             walk(group[name], f"{prefix}{name}/")
 

@@ -202,7 +202,7 @@ points:
     GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}
   cube_threshold: {tiny: 0.3, default: 0.4, paper: 0.99}  # cube cells' bar instead (scenes with cubes; README)
   coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
-  coarse_occupancy: 0.5             # blocks denser than this or the threshold, if lower (and their
+  coarse_occupancy: 0.5             # blocks denser than this or a keep bar, if lower (and their
                                     #   neighbours), are queried in full
   min_points: 8                     # per object, after farthest point sampling
   chunk: 16384                      # points per query of the field

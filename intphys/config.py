@@ -564,7 +564,8 @@ class PointsParams:
     """Cells per block (along each axis) of the coarse pass; 1: query every hull cell."""
     coarse_occupancy: float
     """A block (and its neighbours) is queried in full when the occupancy at its centre,
-    at the fine cell size, exceeds this or the scene's threshold, whichever is lower."""
+    at the fine cell size, exceeds this or a keep bar of the scene (its threshold, its cube
+    threshold), whichever is lowest."""
     min_points: int
     """Each object keeps at least this many points (or all it has)."""
     chunk: int

@@ -60,8 +60,8 @@ def _init_worker(p: Params, scene: str, render: str, sim: str, checkpoint: str) 
 def _extract_one(traj_id: str):
     w = _worker
     g = w["render"][f"trajectories/{traj_id}"]
-    frames, stats = extract_trajectory(w["model"], g["rgb"][...], g["mask"][...], w["w2c"], w["K"],
-                                       list(w["p"].perception.input_views), w["st"])  # fmt: skip
+    masks, views = g["mask"][...], list(w["p"].perception.input_views)
+    frames, stats = extract_trajectory(w["model"], g["rgb"][...], masks, w["w2c"], w["K"], views, w["st"])
     s = w["sim"][f"trajectories/{traj_id}"]
     truth = s["particles/position"][...]
     lab = true_labels(s["particles/material"][...], s["particles/instance"][...])
@@ -70,8 +70,7 @@ def _extract_one(traj_id: str):
     for f, (pts, labels) in enumerate(frames):
         frame_distances(pts, labels, truth[f], lab, spacing, dist)
     cubes = sorted(int(v) for v in np.unique(lab) if v >= CUBE0)
-    shown = g["mask"][:, list(w["p"].perception.input_views)]
-    return dict(g.attrs), frames, stats, dist, cube_stability(frames, cubes, shown), truth, lab
+    return dict(g.attrs), frames, stats, dist, cube_stability(frames, cubes, masks[:, views]), truth, lab
 
 
 def _merge(total: Distances, d: Distances) -> None:

@@ -125,7 +125,8 @@ def main(argv: list[str] | None = None) -> None:
     cells = {"queried": 0, "occupied": 0}
     frames_done = 0
     attrs = {"scale": p.scale, "grid": list(st.grid.shape), "region": list(st.grid.region),
-             "occupancy_threshold": st.threshold, "fps_ratio": st.fps_ratio, "dt": sim.attrs["dt"]}  # fmt: skip
+             "occupancy_threshold": st.threshold, "cube_threshold": st.cube_threshold,
+             "cube_labels": p.points.cube_labels, "fps_ratio": st.fps_ratio, "dt": sim.attrs["dt"]}  # fmt: skip
     init = (p, args.scene, args.render, args.sim, args.checkpoint)
     with atomic_store(args.out, args.scene, attrs) as root:
         root.create_group("trajectories")

@@ -153,12 +153,17 @@ def check_evaluate_outputs(repo: Path) -> None:
 def check_points_contract(repo: Path, scene: str) -> None:
     from intphys.config import load_params
     from intphys.labels import CUBE0, FLUID, GRANULAR
+    from intphys.points.run import extract_settings
     from intphys.points.store import read_points
 
     p = load_params(repo / "params.yaml")
     points = open_store(repo / "data" / "points" / f"{scene}.zarr", scene)
     render = open_store(repo / "data" / "render" / f"{scene}.zarr", scene)
     assert points.attrs["scale"] == "tiny"
+    st = extract_settings(p, scene)  # the bars the points were kept at, for provenance
+    assert points.attrs["occupancy_threshold"] == st.threshold
+    assert points.attrs["cube_threshold"] == st.cube_threshold
+    assert points.attrs["cube_labels"] == p.points.cube_labels
     assert sorted(points["trajectories"].group_keys()) == sorted(render["trajectories"].group_keys())
     region = np.asarray(p.points.regions[scene])
     allowed = {"FluidPour": {FLUID}, "FluidCubeShake": {FLUID} | {CUBE0 + k for k in range(3)},

@@ -269,11 +269,13 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
             L.append(f"| {w[1:]}x | {_fmt(v['width'], 2)} | " + " | ".join(vals) + " |")
     L += ["", "## The paper's claims on this data", ""]
     L += claims_text(t1, roll, abl, wide, ok)
-    L += ["", "## Baselines' training", "", "| scene | model | steps | seconds |", "|---|---|---|---|"]
+    L += ["", "## Baselines' training", "", "| scene | model | steps | training seconds (all runs) |",
+          "|---|---|---|---|"]  # fmt: skip
     for s in SCENES:
         for m, name in (("nerfdy", "NeRF-dy"), ("ae", "AE")):
             tr = baseline_train.get(s, {}).get(m, {}).get("train", {})
-            L.append(f"| {s} | {name} | {tr.get('steps', '—')} | {tr.get('seconds', '—')} |")
+            sec = tr.get("seconds")  # None: resumed from a checkpoint older than the count
+            L.append(f"| {s} | {name} | {tr.get('steps', '—')} | {'—' if sec is None else sec} |")
     L += ["", "## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
     return "\n".join(L)
 

@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> None:
         train_s = time.perf_counter() - start
         model = trainer.model.cpu().eval()
         m: dict = {"train": {"steps": trainer.step, "best_val_rgb_mse": trainer.best_val,
-                             "best_val_latent_mse": trainer.best_dyn_val, "seconds": round(train_s, 1)}}  # fmt: skip
+                             "best_val_latent_mse": trainer.best_dyn_val, "run_seconds": round(train_s, 1),
+                             "seconds": None if trainer.seconds is None else round(trainer.seconds, 1)}}  # fmt: skip
         start = time.perf_counter()
         for split_name, split in (("ind", "test"), ("ood", "extrapolate")):
             if not splits[split]:

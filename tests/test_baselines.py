@@ -155,6 +155,14 @@ def test_resumed_training_through_both_phases_reaches_the_same_weights(synthetic
     second.run()
     for (name, a), b in zip(straight.model.state_dict().items(), second.model.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+    # the training seconds add up over the two runs, as saved at each checkpoint
+    saved = torch.load(tmp_path / "b.pt", weights_only=False)["seconds"]
+    assert 0 < first.seconds < second.seconds == pytest.approx(saved, abs=0.05)
+    legacy = torch.load(tmp_path / "a.pt", weights_only=False)
+    del legacy["seconds"]  # a checkpoint from before the count resumes with its seconds unknown
+    torch.save(legacy, tmp_path / "a.pt")
+    third = make_trainer(synthetic, "nerfdy", tmp_path / "a.pt")
+    assert third.resume() and third.seconds is None and third.elapsed() is None
     path, p, actions = synthetic
     root = zarr.open_group(str(path), mode="r")
     w2c, K = (torch.from_numpy(root[k][...]) for k in ("cameras/world_to_camera", "cameras/intrinsics"))

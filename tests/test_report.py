@@ -78,3 +78,19 @@ def test_the_gap_claim_compares_nerfdys_mse_ratio_out_of_and_in_distribution():
     ok = claims(t1, rollout_table(dynamics, baselines), None, None)
     assert ok["mse_ratio_nerfdy_over_ours"]["FluidPour"] == [2.0, 5.0]
     assert ok["gap_grows_ood"] == {"FluidPour": True, "FluidCubeShake": False, "GranularPush": False}
+
+
+def test_the_baselines_training_table_shows_the_summed_seconds_or_a_dash_when_unknown():
+    from pathlib import Path
+
+    from intphys.config import load_params
+    from intphys.report import render_report
+
+    p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    perception, baselines, dynamics = _hand_made()
+    t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
+    train = {s: {m: {"train": {"steps": 4800, "seconds": 321.5}} for m in ("nerfdy", "ae")} for s in SCENES}
+    train["GranularPush"]["ae"]["train"]["seconds"] = None  # resumed from a checkpoint older than the count
+    md = render_report(p, t1, roll, None, None, claims(t1, roll, None, None), train, [])
+    assert "| FluidPour | NeRF-dy | 4800 | 321.5 |" in md
+    assert "| GranularPush | AE | 4800 | — |" in md and "None" not in md

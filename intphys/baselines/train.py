@@ -19,6 +19,7 @@ import dataclasses
 import logging
 import math
 import random
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -162,12 +163,23 @@ class Trainer:
         self.step = 0
         self.best_val = math.inf
         self.best_dyn_val = math.inf
+        # training seconds behind the saved steps, summed over resumed runs (None: a
+        # checkpoint from before the count); the time of steps lost to an interruption
+        # is not counted, as those steps are trained again
+        self.seconds: float | None = 0.0
+        self._run_start: float | None = None
         vrng = np.random.default_rng(np.random.SeedSequence([p.seed, 777]))
         n_val = min(8, len(self.val_frames))
         self.val_refs = [self.val_frames[i] for i in sorted(vrng.choice(len(self.val_frames), n_val, replace=False))]
         self.val_batch = make_batch(self.source, self.val_refs, p.perception.input_views, 4 * self.size.rays_per_frame,
                                     p.perception.foreground_fraction, vrng).to(dev)  # fmt: skip
         self._latents: dict[str, torch.Tensor] | None = None
+
+    def elapsed(self) -> float | None:
+        """Training seconds of all runs up to now (None when an earlier run's are unknown)."""
+        if self.seconds is None:
+            return None
+        return self.seconds + (time.perf_counter() - self._run_start if self._run_start is not None else 0.0)
 
     @property
     def total_steps(self) -> int:
@@ -178,7 +190,7 @@ class Trainer:
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "dyn_optimizer": self.dyn_optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "dyn_scheduler": self.dyn_scheduler.state_dict(), "rng": rng_state(self.rng, self.gen),
-                "data": self.data}  # fmt: skip
+                "data": self.data, "seconds": self.elapsed()}  # fmt: skip
 
     def resume(self) -> bool:
         if not self.checkpoint.exists():
@@ -189,6 +201,7 @@ class Trainer:
             getattr(self, name).load_state_dict(state[name])
         set_rng_state(state["rng"], self.rng, self.gen)
         self.step, self.best_val, self.best_dyn_val = state["step"], state["best_val"], state["best_dyn_val"]
+        self.seconds = state.get("seconds")  # absent in checkpoints written before the count
         log.info("%s %s: resumed from %s at step %d", self.scene, self.model_name, self.checkpoint, self.step)
         return True
 
@@ -251,6 +264,7 @@ class Trainer:
     # --- the loop -------------------------------------------------------------------
     def run(self, progress: Callable[[int], None] | None = None) -> None:
         self.model.train()
+        self._run_start = time.perf_counter()
         dyn_train = self.windows(val=False)
         dyn_val = self.windows(val=True) or dyn_train
         while self.step < self.total_steps:
@@ -284,6 +298,7 @@ class Trainer:
                 save_checkpoint(self.checkpoint, self.state())
             if progress is not None:
                 progress(self.step)
+        self.seconds, self._run_start = self.elapsed(), None
 
 
 def load_baseline(path: Path, p: Params, scene: str, model: str, w2c: torch.Tensor, K: torch.Tensor, width: int,

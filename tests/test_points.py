@@ -312,3 +312,25 @@ def test_pack_and_unpack_frames_round_trip():
         np.testing.assert_array_equal(l0, l1)
     empty = pack_frames([])
     assert empty[0].shape == (0, 3) and empty[2].tolist() == [0]
+
+
+def test_the_keep_bar_compares_the_float32_occupancy_with_the_exact_threshold():
+    # An occupancy that rounds to float32(0.3) (0.30000001) is above 0.3 and kept. The
+    # comparison's dtype decides it: float32 against a Python float compares at float32
+    # (NumPy 2: not above), against a float64 array at float64 (above). 60f5839 moved from
+    # the first to the second; GranularPush's points (threshold 0.3) changed by such cells.
+    w2c, K = cameras()
+    regions = [(CENTRE, RADIUS, FLUID)]
+    masks = silhouettes(w2c, K, 48, regions)
+    st = dataclasses.replace(settings(), threshold=0.3)
+    target = np.float32(0.3)
+    sigma = np.float32(-np.log(1 - 0.3) / st.grid.delta)
+    for _ in range(64):  # walk sigma by float32 steps until the occupancy is float32(0.3) exactly
+        occ = np.float32(1.0) - np.exp(-np.array([sigma], np.float32) * st.grid.delta)[0]
+        if occ == target:
+            break
+        sigma = np.nextafter(sigma, np.float32(np.inf if occ < target else -np.inf), dtype=np.float32)
+    assert occ == target and float(occ) > 0.3 and not occ > 0.3  # the second at float64, the third at float32
+    pts, labels, _ = extract_frame(AnalyticField(regions, sigma=float(sigma)), torch.zeros(1), w2c, K, masks,
+                                   (48, 48), st)  # fmt: skip
+    assert len(pts) and set(np.unique(labels)) == {FLUID}

@@ -318,7 +318,7 @@ def test_the_keep_bar_compares_the_float32_occupancy_with_the_exact_threshold():
     # An occupancy that rounds to float32(0.3) (0.30000001) is above 0.3 and kept. The
     # comparison's dtype decides it: float32 against a Python float compares at float32
     # (NumPy 2: not above), against a float64 array at float64 (above). 60f5839 moved from
-    # the first to the second; GranularPush's points (threshold 0.3) changed by such cells.
+    # the first to the second (the per-label bar); this pins it, as the two keep different cells.
     w2c, K = cameras()
     regions = [(CENTRE, RADIUS, FLUID)]
     masks = silhouettes(w2c, K, 48, regions)

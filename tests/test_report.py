@@ -81,12 +81,12 @@ def test_the_gap_claim_compares_nerfdys_mse_ratio_out_of_and_in_distribution():
 
 
 def test_the_baselines_training_table_shows_the_summed_seconds_or_a_dash_when_unknown():
-    from pathlib import Path
-
     from intphys.config import load_params
     from intphys.report import render_report
 
-    p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
+    from .conftest import REPO
+
+    p = load_params(REPO / "params.yaml")
     perception, baselines, dynamics = _hand_made()
     t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
     train = {s: {m: {"train": {"steps": 4800, "seconds": 321.5}} for m in ("nerfdy", "ae")} for s in SCENES}

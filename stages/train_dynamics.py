@@ -20,7 +20,7 @@ from tqdm import tqdm  # noqa: E402
 
 from intphys.cli import interrupt_on_sigterm, load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
 from intphys.config import SCENES  # noqa: E402
-from intphys.dynamics.data import load_episodes, tracked_particles  # noqa: E402
+from intphys.dynamics.data import load_episodes, split_trajectories, tracked_particles  # noqa: E402
 from intphys.dynamics.evaluate import evaluate_split, write_curves_csv, write_rollout_gif  # noqa: E402
 from intphys.dynamics.train import Trainer, TrainingError, step_settings  # noqa: E402
 from intphys.io.sim import open_sim, trajectory_ids  # noqa: E402
@@ -64,24 +64,16 @@ def main(argv: list[str] | None = None) -> None:
     device = "cuda" if dp.device == "cuda" or (dp.device == "auto" and torch.cuda.is_available()) else "cpu"
     torch.set_num_threads(dp.threads)
     tune_allocator()  # the per-edge tensors' page faults (intphys/runtime.py)
-    split = {tid: sim[f"trajectories/{tid}"].attrs["split"] for tid in ids}
-    tests = {"ind": [t for t in ids if split[t] == "test"], "ood": [t for t in ids if split[t] == "extrapolate"]}
+    k = dp.sizes[p.scale].val_trajectories_per_setting
+    train_ids, val_ids, tests = split_trajectories(sim, k)
     if dp.preview.trajectory >= len(tests["ind"]):
         log.error("dynamics.preview.trajectory: %d, but %s holds %d test trajectories", dp.preview.trajectory,
                   args.sim, len(tests["ind"]))  # fmt: skip
         raise SystemExit(2)
-    # validation: the last trajectories of each setting's training ones
-    by_setting: dict[str, list[str]] = {}
-    for tid in ids:
-        if split[tid] == "train":
-            by_setting.setdefault(sim[f"trajectories/{tid}"].attrs["setting"], []).append(tid)
-    k = dp.sizes[p.scale].val_trajectories_per_setting
-    if any(len(v) <= k for v in by_setting.values()):
+    if not train_ids:
         log.error("dynamics.sizes.%s.val_trajectories_per_setting: %d leaves a setting without training trajectories",
                   p.scale, k)  # fmt: skip
         raise SystemExit(2)
-    val_ids = [t for v in by_setting.values() for t in v[len(v) - k:]]
-    train_ids = [t for v in by_setting.values() for t in v[: len(v) - k]]
     if not val_ids:
         log.info("%s: no trajectory held out; validating on training windows", args.scene)
         val_ids = train_ids
@@ -150,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
                              pred, v.get("truth", {}).get("chamfer_mean"), v["extracted"]["chamfer_mean"])  # fmt: skip
     metrics["train"] = {"steps": trainer.step, "best_val_chamfer": trainer.best_val, "windows": len(trainer.windows),
                         "supervision": dp.supervision}  # fmt: skip
-    metrics["rollout"] = {"frame_average": st.turns, "base_motion": st.base_motion}
+    metrics["rollout"] = {"frame_average": st.turns, "dtype": st.dtype, "base_motion": st.base_motion}
     log.info("%s: evaluated in %.1f s", args.scene, time.perf_counter() - start)
     write_json(args.metrics, metrics)
 

@@ -123,6 +123,26 @@ def next_displacement(track: np.ndarray, t: int) -> np.ndarray:
     return (track[t + 1] - track[t]).astype(np.float32)
 
 
+def split_trajectories(sim: zarr.Group, val_per_setting: int) -> tuple[list[str], list[str], dict[str, list[str]]]:
+    """The training, validation and test trajectories of a sim store: validation is the
+    last ``val_per_setting`` training trajectories of each setting; the tests are the
+    test (``ind``) and Extrapolate (``ood``) ones. The training list is empty when the
+    held-out ones would leave a setting without any."""
+    ids = trajectory_ids(sim)
+    split = {tid: sim[f"trajectories/{tid}"].attrs["split"] for tid in ids}
+    tests = {"ind": [t for t in ids if split[t] == "test"], "ood": [t for t in ids if split[t] == "extrapolate"]}
+    by_setting: dict[str, list[str]] = {}
+    for tid in ids:
+        if split[tid] == "train":
+            by_setting.setdefault(sim[f"trajectories/{tid}"].attrs["setting"], []).append(tid)
+    if any(len(v) <= val_per_setting for v in by_setting.values()):
+        return [], [], tests
+    k = val_per_setting
+    val_ids = [t for v in by_setting.values() for t in v[len(v) - k:]]
+    train_ids = [t for v in by_setting.values() for t in v[: len(v) - k]]
+    return train_ids, val_ids, tests
+
+
 def load_episodes(points: zarr.Group, sim: zarr.Group, ids: list[str] | None = None,
                   truth: bool = False) -> list[Episode]:  # fmt: skip
     """Episodes of ``ids`` (default: every trajectory), with the simulator's particles

@@ -255,6 +255,10 @@ dynamics:
     FluidPour: {tiny: 1, default: 1, paper: 1}               #   rollouts only, training unchanged; chosen per
     FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   scene of 1, 4, 8 by the validation rollouts, README)
     GranularPush: {tiny: 4, default: 4, paper: 1}
+  rollout_dtype:                    # precision of the rollouts' products (bfloat16: 4-turn steps 1.6-2.9x faster
+    FluidPour: {tiny: float32, default: float32, paper: float32}          #   where the CPU has AMX, the same Chamfer
+    FluidCubeShake: {tiny: bfloat16, default: bfloat16, paper: float32}   #   to 3 digits; float32 where a step is
+    GranularPush: {tiny: bfloat16, default: bfloat16, paper: float32}     #   one turn, README); training float32
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)

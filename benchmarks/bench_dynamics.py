@@ -9,15 +9,21 @@ defaults, to measure what the tuning is worth).
 With ``--train``, also a training step on the same graphs (forward, backward of a squared
 sum of the prediction, Adam), which the stages' wall time is mostly made of. With
 ``--turns K``, also the network averaged over K turns about the vertical axis, as the
-rollouts of the scenes with ``dynamics.frame_average: K`` run it.
+rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--bfloat16``,
+also the steps with their products in bfloat16 (``dynamics.rollout_dtype``), each beside
+the float32 step in the same run, with the bfloat16 step's difference from the float32
+one, relative to the size of one plain float32 step (the predictor's last layer drawn at
+random: it starts at zero).
 
     python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train] [--turns 4]
+                                        [--bfloat16]
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import statistics
 import sys
 import time
@@ -77,6 +83,25 @@ def train_step(model: DynamicsNet, g, repeats: int) -> float:
     return statistics.median(times)
 
 
+def step_ms(step, repeats: int) -> float:
+    """Median milliseconds of ``step()`` after 3 warm-up calls."""
+    times = []
+    for r in range(repeats + 3):
+        t0 = time.perf_counter()
+        step()
+        if r >= 3:
+            times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def random_last(model: DynamicsNet) -> DynamicsNet:
+    """A copy whose predictor's last layer is drawn at random (it starts at zero)."""
+    m = copy.deepcopy(model)
+    torch.manual_seed(1)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    return m
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--threads", type=int, default=2)
@@ -84,6 +109,7 @@ def main() -> None:
     ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
     ap.add_argument("--train", action="store_true", help="also time a training step on the same graphs")
     ap.add_argument("--turns", type=int, default=1, help="also time the network averaged over this many turns")
+    ap.add_argument("--bfloat16", action="store_true", help="also time the steps with bfloat16 products")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
@@ -119,15 +145,23 @@ def main() -> None:
         print(f"{nodes} | {len(g.receivers)} | {nb:.1f} | {1e3 * statistics.median(graph_t):.1f} | "
               f"{1e3 * statistics.median(net_t):.1f} | {1e3 * statistics.median(step_t):.1f} | "
               f"{1e3 * edge_products(len(g.receivers), d.hidden, d.propagation_steps):.1f} | <= {target:.0f} ms")
-        if args.turns > 1:
-            with torch.no_grad():
-                times = []
-                for r in range(args.repeats + 3):
-                    t0 = time.perf_counter()
-                    model(build_graph(x, labels, zeros, floor, hist, nxt, radius), args.turns)
-                    if r >= 3:
-                        times.append(time.perf_counter() - t0)
-            print(f"{nodes} nodes: step averaged over {args.turns} turns {1e3 * statistics.median(times):.1f} ms")
+        for turns in sorted({1, args.turns}) if args.bfloat16 else [args.turns] if args.turns > 1 else []:
+            ms = {}
+            for dtype in (torch.float32, torch.bfloat16) if args.bfloat16 else (torch.float32,):
+                step = functools.partial(lambda t, dt, *a: model(build_graph(*a), t, dt), turns, dtype,
+                                         x, labels, zeros, floor, hist, nxt, radius)  # fmt: skip
+                with torch.no_grad():
+                    ms[dtype] = step_ms(step, args.repeats)
+            line = f"{nodes} nodes: step over {turns} turn{'s' * (turns > 1)}: float32 {ms[torch.float32]:.1f} ms"
+            if args.bfloat16:
+                m = random_last(model)
+                with torch.no_grad():
+                    ref, low, one = m(g, turns), m(g, turns, torch.bfloat16), m(g)
+                # against one plain step's size: a random network's turns partly cancel in their mean
+                diff = float((low - ref)[:nodes].norm() / one[:nodes].norm())
+                line += (f", bfloat16 {ms[torch.bfloat16]:.1f} ms ({ms[torch.float32] / ms[torch.bfloat16]:.2f}x; "
+                         f"difference {diff:.2%} of a float32 step) | <= {target:.0f} ms")
+            print(line)
         if args.train:
             print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
 

@@ -692,6 +692,9 @@ class DynamicsParams:
     frame_average: dict[SceneName, dict[ScaleName, int]]
     """Turns about the vertical axis each rollout step is averaged over (1: none; 4: the
     step is equivariant to quarter turns). Rollouts only: training is unchanged."""
+    rollout_dtype: dict[SceneName, dict[ScaleName, Literal["float32", "bfloat16"]]]
+    """The precision of the rollouts' per-edge and node products (bfloat16: 2.5-3x faster
+    steps on CPUs with AMX, README); training and its validation always run float32."""
     base_motion: dict[SceneName, dict[ScaleName, Literal["none", "nearest_shape"]]]
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the
@@ -719,9 +722,9 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        # per scene and scale; base_motion's values are checked by its type (the loader)
+        # per scene and scale; rollout_dtype's and base_motion's values are checked by their type (the loader)
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
-                            ("frame_average", _positive), ("base_motion", None)):  # fmt: skip
+                            ("frame_average", _positive), ("rollout_dtype", None), ("base_motion", None)):  # fmt: skip
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:

@@ -205,6 +205,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     turns = {s: p.dynamics.frame_average[s][p.scale] for s in SCENES}
     averaged = ", ".join(f"over {k} turns on {s}" for s, k in turns.items() if k > 1)
     based = ", ".join(s for s in SCENES if p.dynamics.base_motion[s][p.scale] != "none")
+    low = ", ".join(s for s in SCENES if p.dynamics.rollout_dtype[s][p.scale] != "float32")
     cube_source = "the input views' masks' vote" if p.points.cube_labels == "masks" else "the field's label head"
     L = [
         "# Results",
@@ -225,7 +226,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
         f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
         f"{averaged or 'on no scene'}; each object point moved with its nearest shape point and corrected by the "
-        f"network on {based or 'no scene'} (`dynamics.base_motion`).",
+        f"network on {based or 'no scene'} (`dynamics.base_motion`); rollout products in bfloat16 on "
+        f"{low or 'no scene'} (`dynamics.rollout_dtype`; training in float32).",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

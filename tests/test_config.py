@@ -510,6 +510,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.frame_average.GranularPush.tiny: expected an integer, got 2.5",
         ),
         (
+            "dynamics.rollout_dtype.GranularPush.default",
+            "float16",
+            "dynamics.rollout_dtype.GranularPush.default: expected one of 'float32', 'bfloat16', got 'float16'",
+        ),
+        (
             "dynamics.base_motion.FluidCubeShake.default",
             "nearest",
             "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
@@ -662,6 +667,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("dynamics.rotation_augment.GranularPush", "dynamics.rotation_augment.GranularPush: missing"),
         ("dynamics.centroid_weight.FluidPour.paper", "dynamics.centroid_weight.FluidPour.paper: missing"),
         ("dynamics.frame_average.FluidCubeShake", "dynamics.frame_average.FluidCubeShake: missing"),
+        ("dynamics.rollout_dtype.FluidPour.tiny", "dynamics.rollout_dtype.FluidPour.tiny: missing"),
         ("dynamics.base_motion.GranularPush.tiny", "dynamics.base_motion.GranularPush.tiny: missing"),
         ("dynamics.base_motion", "dynamics.base_motion: missing"),
         ("points.cube_labels", "points.cube_labels: missing (expected one of 'head', 'masks')"),

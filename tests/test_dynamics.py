@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from intphys.dynamics import model as model_module
 from intphys.dynamics.data import (
     Episode,
     displacement_history,
@@ -19,7 +20,17 @@ from intphys.dynamics.data import (
     tracked_particles,
 )
 from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radius_edges, radius_edges_naive
-from intphys.dynamics.model import DynamicsNet, Normaliser, aggregate, aggregate_naive, rigid_fit, rigid_project
+from intphys.dynamics.model import (
+    DynamicsNet,
+    Normaliser,
+    aggregate,
+    aggregate_naive,
+    linear_relu,
+    linear_relu_naive,
+    relu_,
+    rigid_fit,
+    rigid_project,
+)
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
 from intphys.dynamics.train import (
     PointState,
@@ -205,6 +216,75 @@ def test_frame_average_is_equivariant_to_quarter_turns_cancels_a_fixed_drift_and
         torch.testing.assert_close(drift[:, 2], m(g)[fluid, 2])  # the vertical part stays
 
 
+def test_the_one_pass_turned_step_equals_the_turn_loop_in_float32_and_stays_near_it_in_bfloat16():
+    m = net(5)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    g = graph_of(toy_episode(seed=5), 3)
+    objects, cube = slice(0, g.objects), torch.nonzero(g.instance == 0).squeeze(1)
+    with torch.no_grad():
+        assert torch.equal(m(g, 4), m.forward_turns_loop(g, 4))  # float32 rollouts: the loop, as they always ran
+        for turns in (1, 4):
+            ref = m.forward_turns_loop(g, turns)
+            torch.testing.assert_close(m._predict(g, m.turned_displacement(g, turns)), ref, atol=1e-6, rtol=1e-5)
+            low = m(g, turns, torch.bfloat16)
+            err = float((low - ref)[objects].norm() / ref[objects].norm())
+            assert 0 < err < 0.02, err  # rounded, not equal; within 2% of the float32 step
+            torch.testing.assert_close(low[g.objects:], g.next_disp[g.objects:])  # shapes still as known
+            src, dst = g.pos[cube], g.pos[cube] + low[cube]
+            r, t = rigid_fit(src, dst)
+            torch.testing.assert_close(src @ r.T + t, dst, atol=1e-5, rtol=1e-5)  # still one rigid motion
+        # the 4-turn average stays equivariant to quarter turns in bfloat16, up to its rounding
+        quarter = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        turned = dataclasses.replace(g, pos=g.pos @ quarter.T, history=g.history @ quarter.T,
+                                     next_disp=g.next_disp @ quarter.T)  # fmt: skip
+        plain_gap = (m(turned) - m(g) @ quarter.T)[objects].abs().max()
+        low_gap = (m(turned, 4, torch.bfloat16) - m(g, 4, torch.bfloat16) @ quarter.T)[objects].abs().max()
+        assert plain_gap > 10 * low_gap
+
+
+def test_the_cast_weights_are_kept_between_steps_and_follow_every_parameter_change():
+    m = net(5)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    g = graph_of(toy_episode(seed=5), 3)
+    with torch.no_grad():
+        before = m(g, 4, torch.bfloat16)
+        assert m.cast_weights(torch.bfloat16) is m.cast_weights(torch.bfloat16)  # cast once per rollout, not per step
+        m.prop_node.weight.mul_(2.0)  # in place, as an optimiser step or load_state_dict
+        after = m(g, 4, torch.bfloat16)
+        assert not torch.equal(after, before)
+        fresh = net(5)
+        fresh.load_state_dict(m.state_dict())
+        assert torch.equal(after, fresh(g, 4, torch.bfloat16))
+        other = net(7)
+        torch.nn.init.normal_(other.predictor[-1].weight, std=0.1)
+        m.load_state_dict(other.state_dict())
+        assert torch.equal(m(g, 4, torch.bfloat16), other(g, 4, torch.bfloat16))
+
+
+def test_the_bfloat16_relu_on_the_bits_is_torchs_relu_for_every_value():
+    every = torch.arange(-(2**15), 2**15, dtype=torch.int32).to(torch.int16).view(torch.bfloat16)
+    values = every[~torch.isnan(every)]  # +-0, subnormals, +-inf included
+    ours = relu_(values.clone())
+    assert torch.equal(ours, torch.relu(values))  # as values: -0 == 0
+    assert not (ours.view(torch.int16) < 0).any()  # no negative bit pattern left (-0 becomes +0)
+    x = torch.randn(50, 7)
+    assert torch.equal(relu_(x.clone()), torch.relu(x))  # float32: torch's own
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_linear_relu_against_the_naive_layer_with_and_without_the_fused_product(fused, monkeypatch):
+    if not fused:
+        monkeypatch.setattr(model_module, "_FUSED_LINEAR", None)
+    elif model_module._FUSED_LINEAR is None:
+        pytest.skip("this torch build has no fused oneDNN linear")
+    torch.manual_seed(0)
+    x, w, b = torch.randn(300, 40), torch.randn(24, 40) / 6, torch.randn(24)
+    torch.testing.assert_close(linear_relu(x, w, b), linear_relu_naive(x, w, b))
+    low = linear_relu(x.bfloat16(), w.bfloat16(), b.bfloat16())
+    assert low.dtype == torch.bfloat16
+    torch.testing.assert_close(low.float(), linear_relu_naive(x, w, b), atol=0.05, rtol=0.02)
+
+
 def test_rollouts_use_the_frame_average_and_training_steps_without_it(params, tmp_path):
     ep, model = toy_episode(frames=5), net(2)
     torch.nn.init.normal_(model.predictor[-1].weight, std=0.1)
@@ -217,6 +297,16 @@ def test_rollouts_use_the_frame_average_and_training_steps_without_it(params, tm
     tr = Trainer(q, "FluidCubeShake", [ep], [ep], tmp_path / "f.pt")
     assert tr.st.turns == 1
     assert tr.config == Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "g.pt").config  # resumable alike
+    # the rollouts' precision likewise: rollouts only
+    low = {s: {k: "bfloat16" for k in ("tiny", "default", "paper")} for s in table}
+    r = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, rollout_dtype=low))
+    assert step_settings(r, "GranularPush").dtype == "bfloat16"
+    tr = Trainer(r, "GranularPush", [ep], [ep], tmp_path / "h.pt")
+    assert tr.st.dtype == "float32"
+    assert tr.config == Trainer(p, "GranularPush", [ep], [ep], tmp_path / "i.pt").config
+    bf = rollout(model, ep, dataclasses.replace(ST, turns=4, dtype="bfloat16"))
+    gap = np.abs(bf[-1][0] - avg[-1][0]).max()
+    assert 0 < gap < 0.02 * np.abs(avg[-1][0] - ep.frames[0][0]).max()  # rounded, within 2% of the motion
 
 
 def test_base_motion_gives_objects_their_nearest_shape_step_and_an_untrained_model_follows_the_shapes():

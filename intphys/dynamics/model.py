@@ -86,6 +86,36 @@ class SplitLinear(nn.Module):
         return nn.functional.linear(concatenated, torch.cat(parts, 1), self.receiver.bias)
 
 
+def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """relu(x W^T + b) without autograd; in bfloat16 on the CPU by oneDNN's product with
+    the ReLU fused into it (1.6x faster than the product and a separate pass over the
+    result here), where this torch build has it."""
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _FUSED_LINEAR is not None:
+        return _FUSED_LINEAR(x, weight, bias, "relu", [None], "")
+    return relu_(torch.addmm(bias, x, weight.T))
+
+
+def relu_(x: torch.Tensor) -> torch.Tensor:
+    """ReLU in place; a bfloat16 tensor's as a clamp of its bits read as int16, which
+    is the same map (a bfloat16 with the sign bit set is a negative int16, and +0 is 0)
+    and 7x faster here than torch's bfloat16 ReLU, which widens every element to float32
+    and back. A NaN with the sign bit set (x86's default NaN) becomes 0 there, as it
+    would through torch's ReLU on some backends; the float32 positions stay NaN."""
+    if x.dtype == torch.bfloat16:
+        x.view(torch.int16).clamp_min_(0)
+        return x
+    return x.relu_()
+
+
+def linear_relu_naive(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    return torch.relu(nn.functional.linear(x, weight, bias))
+
+
+_FUSED_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+"""oneDNN's linear with a fused pointwise op: internal to torch (its compiler's CPU
+backend emits it), so looked up, never required."""
+
+
 def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
     """Sum of the messages (E, C) per receiving node -> (nodes, C)."""
     out = messages.new_zeros(nodes, messages.shape[1])
@@ -137,20 +167,119 @@ class DynamicsNet(nn.Module):
         same = ((ri >= 0) & (ri == si)).to(rel.dtype)[:, None]
         return torch.cat([rel, dist, etype, same], 1)
 
-    def forward(self, g: Graph, turns: int = 1) -> torch.Tensor:
+    def forward(self, g: Graph, turns: int = 1, edge_dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """(N, 3) predicted displacement of every node to t+1; shapes get their known
         one, rigid bodies an exact rigid motion. With ``turns`` k > 1 the network's
         displacements are averaged over the graph turned by 360/k degree steps about the
         vertical axis (each turned back), which makes the step exactly equivariant to
-        those turns and cancels any fixed horizontal drift; the rigid fit comes after."""
-        if turns == 1:
-            return self._predict(g, self.raw_displacement(g))
+        those turns and cancels any fixed horizontal drift; the rigid fit comes after.
+        ``edge_dtype`` bfloat16 runs the per-edge work in bfloat16 (``turned_displacement``;
+        rollouts only, no autograd)."""
+        if edge_dtype == torch.float32:  # as trained, and as the committed rollouts ran
+            return self._predict(g, self.raw_displacement(g)) if turns == 1 else self.forward_turns_loop(g, turns)
+        return self._predict(g, self.turned_displacement(g, turns, edge_dtype))
+
+    def forward_turns_loop(self, g: Graph, turns: int) -> torch.Tensor:
+        """``forward(g, turns)`` as it reads: the network run on each turned graph in
+        turn, each answer turned back, the mean. The reference for the tests."""
         disp = torch.zeros_like(g.pos)
         for k in range(turns):
             r = _turn(2 * math.pi * k / turns, g.pos)
             turned = dataclasses.replace(g, pos=g.pos @ r.T, history=g.history @ r.T, next_disp=g.next_disp @ r.T)
             disp += self.raw_displacement(turned) @ r  # turned back: r^T d, row-wise
         return self._predict(g, disp / turns)
+
+    def cast_weights(self, dtype: torch.dtype) -> dict:
+        """The weights ``turned_displacement`` multiplies by, cast to ``dtype`` once and
+        kept until a parameter changes (its version counter moves on every in-place update:
+        an optimiser step, ``load_state_dict``): a rollout steps 60 times with the same."""
+        key = (dtype, tuple((q.data_ptr(), q._version) for q in self.parameters()))
+        cached = self.__dict__.get("_cast")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+
+        def low(layer: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+            return layer.weight.detach().to(dtype), layer.bias.detach().to(dtype)
+
+        def split(layer: SplitLinear) -> tuple[torch.Tensor, torch.Tensor]:  # both node parts as one product
+            w = torch.cat([layer.receiver.weight, layer.sender.weight]).detach()
+            b = torch.cat([layer.receiver.bias, torch.zeros_like(layer.receiver.bias)]).detach()
+            return w.to(dtype), b.to(dtype)
+
+        weights = {
+            "edge_in": split(self.edge_in), "edge_in_edge_t": self.edge_in.edge.weight.detach().T.to(dtype),
+            "edge_rest": [low(m) for m in self.edge_rest[::2]],  # its Linear layers, each followed by a ReLU
+            "node": [low(self.node_in)] + [low(m) for m in self.node_rest[::2]],
+            "prop_edge": split(self.prop_edge), "prop_edge_self_t": self.prop_edge_self.weight.detach().T.to(dtype),
+            "prop_node": [low(self.prop_node)],
+        }  # fmt: skip
+        self.__dict__["_cast"] = (key, weights)  # not a buffer: never saved, never moved
+        return weights
+
+    def turned_displacement(self, g: Graph, turns: int, edge_dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(N, 3) the mean over ``turns`` turns of ``raw_displacement`` of the turned
+        graph, each turned back, in one pass (rollouts; no autograd); zero for the shape
+        nodes, whose known step ``_predict`` puts in place. The turns share the
+        edges, so turn k's features sit in slot k of (rows, turns, C) tensors: every
+        gather runs once over rows ``turns`` times wider, every product once on
+        (rows * turns, C), and the sums per receiver are segment sums over the edges
+        sorted by receiver (``embedding_bag``, 4x faster than ``index_add_`` here). With
+        ``edge_dtype`` bfloat16 the encoders' and propagators' products and the per-edge
+        tensors are bfloat16 (the products and the segment sums accumulate in float32; on
+        CPUs with AMX the products run 6-10x faster); the node states h, their residual
+        sums and the state predictor stay float32 (with the predictor in bfloat16 too,
+        the step moved twice as far from the float32 one)."""
+        rots = torch.stack([_turn(2 * math.pi * k / turns, g.pos) for k in range(turns)])  # (T, 3, 3)
+        n, e_count, hid, dt, f32 = g.nodes, len(g.receivers), self.hidden, edge_dtype, g.pos.dtype
+        order = torch.argsort(g.receivers, stable=True)  # stable: each receiver's messages in their order
+        rec, snd = g.receivers[order], g.senders[order]
+        offsets = torch.searchsorted(rec, torch.arange(n, device=rec.device))
+        edge_rows = torch.arange(e_count, device=rec.device)
+        # the node and edge features of each turned graph, as node_features / edge_features
+        hist = self.norm.displacement(torch.einsum("nhc,kdc->nkhd", g.history, rots)).reshape(n, turns, -1)
+        nxt = self.norm.displacement(torch.einsum("nc,kdc->nkd", g.next_disp, rots))
+        onehot = nn.functional.one_hot(g.cls, CLASSES).to(f32)[:, None].expand(n, turns, CLASSES)
+        v = torch.cat([hist, nxt, onehot], 2)
+        rel = self.norm.offset(g.pos.index_select(0, rec) - g.pos.index_select(0, snd))
+        dist = rel.norm(dim=1, keepdim=True)
+        etype = nn.functional.one_hot(g.cls[rec] * CLASSES + g.cls[snd], EDGE_TYPES).to(f32)
+        ri, si = g.instance[rec], g.instance[snd]
+        same = ((ri >= 0) & (ri == si)).to(f32)[:, None]
+        e = torch.cat([torch.einsum("ec,kdc->ekd", rel, rots),
+                       torch.cat([dist, etype, same], 1)[:, None].expand(e_count, turns, -1)], 2)  # fmt: skip
+        # row (i * T + k) * 2 of a gather's node parts is node i's receiver part in turn k, the next its sender part
+        slot = torch.arange(turns, device=rec.device)
+        bag = torch.stack([(rec[:, None] * turns + slot) * 2, (snd[:, None] * turns + slot) * 2 + 1], 2)
+        bag = bag.view(e_count * turns, 2)
+
+        def gather(wb: tuple[torch.Tensor, torch.Tensor], x: torch.Tensor) -> torch.Tensor:  # (N, T, C) -> (E*T, hid)
+            parts = nn.functional.linear(x.to(dt), *wb).view(n * turns * 2, hid)
+            return nn.functional.embedding_bag(bag, parts, mode="sum")
+
+        def aggregate_turns(m: torch.Tensor) -> torch.Tensor:  # (E * T, hid) -> (N, T, hid), float32
+            sums = nn.functional.embedding_bag(edge_rows, m.view(e_count, turns * hid), offsets, mode="sum")
+            return sums.to(f32).view(n, turns, hid)
+
+        def node_layers(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+            y = x.reshape(n * turns, -1).to(dt)
+            for weight, bias in layers:  # each followed by a ReLU
+                y = linear_relu(y, weight, bias)
+            return y.to(f32).view(n, turns, -1)
+
+        w = self.cast_weights(dt)
+        x = relu_(gather(w["edge_in"], v).addmm_(e.reshape(e_count * turns, -1).to(dt), w["edge_in_edge_t"]))
+        for wb in w["edge_rest"]:
+            x = linear_relu(x, *wb)
+        h = node_layers(torch.cat([v, aggregate_turns(x)], 2), w["node"])
+        g_l = x
+        for _ in range(self.steps):
+            g_l = relu_(gather(w["prop_edge"], h).addmm_(g_l, w["prop_edge_self_t"]))
+            h = node_layers(torch.cat([h, aggregate_turns(g_l)], 2), w["prop_node"]) + h
+        # the object nodes only: the shapes take their known step (_predict), and outnumber them on FluidCubeShake
+        disp = self.norm.displacement_inverse(self.predictor(h[: g.objects]))  # (objects, T, 3), turned
+        out = torch.zeros_like(g.pos)
+        out[: g.objects] = torch.einsum("nkd,kdc->nc", disp, rots) / turns  # each turned back: r_k^T d, row-wise
+        return out
 
     def raw_displacement(self, g: Graph) -> torch.Tensor:
         """(N, 3) the state predictor's displacement of every node, before the known

@@ -69,21 +69,24 @@ class StepSettings:
     """Frame average of each step (``DynamicsNet.forward``); training always steps with 1."""
     base_motion: str = "none"
     """``nearest_shape``: object points start from their nearest shape point's known step."""
+    dtype: str = "float32"
+    """Precision of the network's products in a step (``DynamicsNet.forward``); training always float32."""
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
-    """The settings of a rollout step; the Trainer replaces ``turns`` by 1."""
+    """The settings of a rollout step; the Trainer replaces ``turns`` by 1 and ``dtype`` by float32."""
     d = p.dynamics
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
                         d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale],
-                        d.frame_average[scene][p.scale], d.base_motion[scene][p.scale])  # fmt: skip
+                        d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
+                        d.rollout_dtype[scene][p.scale])  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
     """Everything that decides the trained weights (device and threads only change speed)."""
     d = dataclasses.asdict(p.dynamics)
-    for k in ("device", "threads", "sizes", "preview", "frame_average"):  # frame_average: rollouts only
+    for k in ("device", "threads", "sizes", "preview", "frame_average", "rollout_dtype"):  # the last two: rollouts only
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
@@ -143,7 +146,7 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
         graphs.append(build_graph(s.pos, s.labels, s.history, spos, shist, snext, st.radius,
                                   st.base_motion == "nearest_shape"))  # fmt: skip
     batch, slices = batch_graphs(graphs)
-    disp = model(batch, st.turns)
+    disp = model(batch, st.turns, getattr(torch, st.dtype))
     out = []
     for s, sl in zip(states, slices, strict=True):
         d = disp[sl]
@@ -220,7 +223,7 @@ class Trainer:
         p = self.params
         self.size = p.dynamics.sizes[p.scale]
         # trained on single steps (turned windows do the averaging's work); frame_average is for rollouts
-        self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1)
+        self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1, dtype="float32")
         self.config = training_config(p, self.scene, self.spacing_weight)
         torch.manual_seed(p.seed)
         random.seed(p.seed)

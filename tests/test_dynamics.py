@@ -134,6 +134,20 @@ def test_batched_graphs_predict_what_each_graph_predicts_alone():
         torch.testing.assert_close(together[sl], model(g)[: g.objects], atol=1e-5, rtol=1e-5)
 
 
+def test_batched_graphs_predict_what_each_graph_predicts_alone_in_the_bfloat16_turned_step():
+    ep = toy_episode()
+    model = net()
+    torch.nn.init.normal_(model.predictor[-1].weight, std=0.1)
+    gs = [graph_of(ep, t) for t in (1, 4)]
+    batch, slices = batch_graphs(gs)
+    with torch.no_grad():
+        together = model(batch, 4, torch.bfloat16)
+        for g, sl in zip(gs, slices, strict=True):
+            alone = model(g, 4, torch.bfloat16)[: g.objects]
+            assert alone.abs().max() > 1e-3  # the objects move: a zero answer would pass too
+            torch.testing.assert_close(together[sl], alone, atol=1e-5, rtol=1e-3)
+
+
 # --- the network ----------------------------------------------------------------------
 def test_normaliser_round_trips():
     norm = Normaliser(0.03, 0.2)

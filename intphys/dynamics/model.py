@@ -275,10 +275,12 @@ class DynamicsNet(nn.Module):
         for _ in range(self.steps):
             g_l = relu_(gather(w["prop_edge"], h).addmm_(g_l, w["prop_edge_self_t"]))
             h = node_layers(torch.cat([h, aggregate_turns(g_l)], 2), w["prop_node"]) + h
-        # the object nodes only: the shapes take their known step (_predict), and outnumber them on FluidCubeShake
-        disp = self.norm.displacement_inverse(self.predictor(h[: g.objects]))  # (objects, T, 3), turned
+        # the object nodes only (in a batch, each graph's come first): the shapes take their known step
+        # (_predict), and outnumber them on FluidCubeShake
+        objects = torch.nonzero(g.cls != SHAPE_CLASS).squeeze(1)
+        disp = self.norm.displacement_inverse(self.predictor(h.index_select(0, objects)))  # (objects, T, 3), turned
         out = torch.zeros_like(g.pos)
-        out[: g.objects] = torch.einsum("nkd,kdc->nc", disp, rots) / turns  # each turned back: r_k^T d, row-wise
+        out[objects] = torch.einsum("nkd,kdc->nc", disp, rots) / turns  # each turned back: r_k^T d, row-wise
         return out
 
     def raw_displacement(self, g: Graph) -> torch.Tensor:

@@ -28,7 +28,7 @@ from intphys.config import SCENES, load_params  # noqa: E402
 from intphys.dynamics import rollout as rollout_module  # noqa: E402
 from intphys.dynamics.data import load_episodes, split_trajectories  # noqa: E402
 from intphys.dynamics.evaluate import evaluate_split  # noqa: E402
-from intphys.dynamics.train import build_model, step_settings  # noqa: E402
+from intphys.dynamics.train import load_dynamics, step_settings  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
@@ -60,15 +60,12 @@ def main() -> None:
     scene = args.scene
     points = open_points(ROOT / f"data/points/{scene}.zarr")
     sim = open_sim(ROOT / f"data/sim/{scene}.zarr")
-    state = torch.load(ROOT / f"models/dynamics/{scene}.pt", map_location="cpu", weights_only=False)
-    model = build_model(p, 1.0, scene)  # the displacement scale is a buffer: the checkpoint's replaces it
-    model.load_state_dict(state["model"])
-    model.eval()
+    model = load_dynamics(ROOT / f"models/dynamics/{scene}.pt", p, scene)  # refused if trained under other params
     _, val_ids, tests = split_trajectories(sim, p.dynamics.sizes[p.scale].val_trajectories_per_setting)
     splits = {"val": load_episodes(points, sim, val_ids)}
     splits.update({k: load_episodes(points, sim, v, truth=True) for k, v in tests.items()})
     base = step_settings(p, scene)
-    print(f"{scene}: checkpoint step {state['step']}; params' rollouts: {base.turns} turns, {base.dtype}; "
+    print(f"{scene}: params' rollouts: {base.turns} turns, {base.dtype}; "
           f"{len(splits['val'])} validation, {len(splits['ind'])} InD, {len(splits['ood'])} OoD trajectories; "
           f"{args.threads} threads")
     print("turns | dtype | validation (extracted) | InD (particles) | OoD (particles) | step ms (median) | steps")

@@ -15,7 +15,11 @@ measured in alternating rounds and the fraction is the median of the rounds' rat
 range. The allocator is tuned as the training stage tunes it (``--default-allocator``:
 glibc's defaults).
 
+With ``--compute-dtype float32 bfloat16``, both precisions in the same rounds (the
+fraction is still of the float32 product rate: what the machine gives the stage).
+
     python benchmarks/bench_perception.py [--scale default] [--threads 2] [--rounds 9] [--repeat 5]
+                                          [--compute-dtype float32 bfloat16]
 """
 
 from __future__ import annotations
@@ -61,22 +65,25 @@ def mlp_flops(model, points: int, views: int) -> float:
 
 
 def time_mlp(model, points: int, views: int, repeat: int) -> float:
-    """Best seconds of forward + backward of the MLP part alone."""
+    """Best seconds of forward + backward of the MLP part alone, in the model's compute
+    precision (the sampled features in it, as ``encode`` leaves them)."""
     x = torch.randn(1, points, 3)
-    z = torch.randn(1, views, points, model.combine_block * model.width)
+    z = torch.randn(1, views, points, model.combine_block * model.width).to(model.compute_dtype)
     best = float("inf")
     for _ in range(repeat):
         t0 = time.perf_counter()
-        h = model.lin_in(positional_encoding(x, model.pe_frequencies, model.pe_scale))[:, None]
-        for i, block in enumerate(model.blocks):
-            if i == model.combine_block:
+        with model.autocast():
+            h = model.lin_in(positional_encoding(x, model.pe_frequencies, model.pe_scale))[:, None]
+            for i, block in enumerate(model.blocks):
+                if i == model.combine_block:
+                    h = h.mean(1)
+                if i < model.combine_block:
+                    h = h + z[..., i * model.width : (i + 1) * model.width]
+                h = block(h)
+            if model.combine_block == len(model.blocks):
                 h = h.mean(1)
-            if i < model.combine_block:
-                h = h + z[..., i * model.width : (i + 1) * model.width]
-            h = block(h)
-        if model.combine_block == len(model.blocks):
-            h = h.mean(1)
-        model.head(torch.relu(h)).sum().backward()
+            out = model.head(torch.relu(h)).float()
+        out.sum().backward()
         best = min(best, time.perf_counter() - t0)
     return best
 
@@ -88,6 +95,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=9, help="alternating rounds of products and MLP passes")
     ap.add_argument("--repeat", type=int, default=5, help="timed training steps")
     ap.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc settings alone")
+    ap.add_argument("--compute-dtype", nargs="+", choices=["float32", "bfloat16"], default=None,
+                    help="the model's compute precision(s), measured in the same rounds (default: the params')")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator(mmap=False)  # as stages/train_perception.py
@@ -95,17 +104,21 @@ def main() -> None:
     p = dataclasses.replace(p, scale=args.scale)
     size, per = p.perception.sizes[args.scale], p.perception
     image = p.render.image_size[args.scale]
-    torch.manual_seed(0)
-    model = build_model(size, per, "FluidCubeShake")
+    dtypes = args.compute_dtype or [size.compute_dtype]
+    models = {}
+    for dt in dtypes:
+        torch.manual_seed(0)
+        models[dt] = build_model(dataclasses.replace(size, compute_dtype=dt), per, "FluidCubeShake")
     views = len(per.input_views)
     points = size.batch_frames * size.rays_per_frame * size.samples_per_ray
-    flops = 3 * mlp_flops(model, points, views)
-    time_mlp(model, points, views, 1)  # warm-up
-    peaks, rates = [], []
+    flops = 3 * mlp_flops(models[dtypes[0]], points, views)
+    for model in models.values():
+        time_mlp(model, points, views, 1)  # warm-up
+    peaks, rates = [], {dt: [] for dt in dtypes}
     for _ in range(args.rounds):
         peaks.append(matmul_gflops(3))
-        rates.append(flops / time_mlp(model, points, views, 2) / 1e9)
-    ratios = [r / q for r, q in zip(rates, peaks, strict=True)]
+        for dt, model in models.items():
+            rates[dt].append(flops / time_mlp(model, points, views, 2) / 1e9)
 
     w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], p.render.views, image))
     rng = np.random.default_rng(0)
@@ -120,18 +133,19 @@ def main() -> None:
         labels=torch.from_numpy(rng.choice([0, 1, 3, 10], (b, r))),
     )
     bounds = torch.tensor(per.bounds["FluidCubeShake"])
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    opts = {dt: torch.optim.Adam(m.parameters(), lr=1e-4) for dt, m in models.items()}
     gen = torch.Generator().manual_seed(0)
-    steps = []
-    for _ in range(args.repeat + 1):
-        t0 = time.perf_counter()
-        loss = batch_loss(model, batch, w2c, K, list(per.input_views), bounds, size.samples_per_ray,
-                          per.label_loss_weight, gen)["total"]  # fmt: skip
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        steps.append(time.perf_counter() - t0)
-    step_s = statistics.median(steps[1:])
+    steps = {dt: [] for dt in dtypes}
+    for r_ in range(args.repeat + 1):
+        for dt, model in models.items():  # interleaved, so that a slow spell hits every precision alike
+            t0 = time.perf_counter()
+            loss = batch_loss(model, batch, w2c, K, list(per.input_views), bounds, size.samples_per_ray,
+                              per.label_loss_weight, gen, size.fine_samples_per_ray)["total"]  # fmt: skip
+            opts[dt].zero_grad()
+            loss.backward()
+            opts[dt].step()
+            if r_ > 0:  # the first: warm-up
+                steps[dt].append(time.perf_counter() - t0)
     report = {
         "scale": args.scale,
         "threads": args.threads,
@@ -142,12 +156,17 @@ def main() -> None:
         "rounds": args.rounds,
         "matmul_gflops_median": round(statistics.median(peaks), 1),
         "matmul_gflops_range": [round(min(peaks), 1), round(max(peaks), 1)],
-        "mlp_gflops_median": round(statistics.median(rates), 1),
-        "mlp_fraction_of_matmul": round(statistics.median(ratios), 3),
-        "mlp_fraction_range": [round(min(ratios), 3), round(max(ratios), 3)],
-        "train_step_s": round(step_s, 3),
-        "train_rays_per_s": round(b * r / step_s, 1),
     }
+    for dt in dtypes:
+        ratios = [r / q for r, q in zip(rates[dt], peaks, strict=True)]
+        step_s = statistics.median(steps[dt])
+        report[dt] = {
+            "mlp_gflops_median": round(statistics.median(rates[dt]), 1),
+            "mlp_fraction_of_float32_matmul": round(statistics.median(ratios), 3),
+            "mlp_fraction_range": [round(min(ratios), 3), round(max(ratios), 3)],
+            "train_step_s": round(step_s, 3),
+            "train_rays_per_s": round(b * r / step_s, 1),
+        }
     print(json.dumps(report, indent=2))
 
 

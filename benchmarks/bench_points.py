@@ -5,7 +5,9 @@ query, threshold, labels, farthest point sampling) on real frames of the render 
   grid, with and without the coarse pass, and the occupied cells the coarse pass loses;
 - paper: the paper's sizes, a 5 x 512 field (3 blocks per view) conditioned on all 6
   views on a 40^3 grid (70^3 for GranularPush), untrained (its weights change which cells
-  are occupied, not the cost of a query), against a dense query of the whole grid.
+  are occupied, not the cost of a query), against a dense query of the whole grid; in
+  float32 and with ``compute_dtype`` bfloat16 (the same weights), each timed twice,
+  interleaved, the better kept.
 
     python benchmarks/bench_points.py [--scene FluidCubeShake] [--frames 10] [--threads 2]
 """
@@ -98,18 +100,30 @@ def main() -> None:
     big = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale).eval()
     views = list(range(len(w2c)))
     t_paper, res_p = time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])
+    low = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale,
+                    compute_dtype=torch.bfloat16).eval()  # fmt: skip
+    low.load_state_dict(big.state_dict())
+    t_low, _ = time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])
+    t_paper = min(t_paper, time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # both twice,
+    t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
     with torch.no_grad():
         feats = big.encode_frame(rgb[frames[0], views], masks[frames[0], views])
         pts = st_paper.grid.centres()
         t0 = time.perf_counter()
         query_field(big, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
         t_dense = time.perf_counter() - t0
+        feats = low.encode_frame(rgb[frames[0], views], masks[frames[0], views])
+        t0 = time.perf_counter()
+        query_field(low, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
+        t_dense_low = time.perf_counter() - t0
     report["paper"] = {
         "grid": [n, n, n],
         "model": {"width": 512, "blocks": 5, "combine_block": 3, "views": len(views)},
         "s_per_frame_hull_and_coarse": round(t_paper, 4),
+        "s_per_frame_hull_and_coarse_bfloat16": round(t_low, 4),
         "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_p])),
         "s_dense_query_of_the_grid": round(t_dense, 3),
+        "s_dense_query_of_the_grid_bfloat16": round(t_dense_low, 3),
     }
     print(json.dumps(report, indent=2))
 

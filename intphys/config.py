@@ -465,6 +465,10 @@ class PerceptionSizeParams:
     checkpoint_every: int
     eval_frames_per_trajectory: int
     """Frames per test trajectory whose held-out views are rendered for the metrics."""
+    compute_dtype: Literal["float32", "bfloat16"]
+    """Precision of the encoder's convolutions and the MLP's products and activations, in
+    training and everywhere the model runs after (weights, compositing and losses stay
+    float32)."""
 
     def _validate(self, key: str) -> None:
         for name in ("width", "blocks", "steps", "batch_frames", "rays_per_frame", "samples_per_ray",

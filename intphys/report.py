@@ -214,7 +214,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"params from `{p.source}`. Every number below is read from `metrics/`; `dvc metrics show` lists them.",
         "",
         f"- Perception (ours): {size.steps} steps of {size.batch_frames} frames x {size.rays_per_frame} rays x "
-        f"{size.samples_per_ray} samples, width {size.width}, {size.blocks} blocks.",
+        f"{size.samples_per_ray} samples, width {size.width}, {size.blocks} blocks, in {size.compute_dtype} "
+        f"(`perception.sizes.{p.scale}.compute_dtype`).",
         f"- Baselines: the same {bsize.steps} representation steps of {bsize.batch_frames} frames (NeRF-dy: "
         f"{bsize.rays_per_frame} rays x {bsize.samples_per_ray} samples per frame, width {bsize.nerf_width}, "
         f"{bsize.nerf_blocks} blocks; the AE decodes whole target views), then {bsize.dynamics_steps} steps of the "

@@ -307,3 +307,57 @@ def test_mask_carving_empties_points_on_the_background_of_any_input_view():
         ref = plain.query(plain.encode(images, masks), w2c[views], K[views], (16, 16), pts)[1]
     assert (ref > 0).all() and out[0, 0] == 0 and out[0, 1] == 0
     torch.testing.assert_close(out[0, 2], ref[0, 2])  # below the table's margin: left alone
+
+
+# --- compute precision -----------------------------------------------------------------
+def test_bfloat16_compute_follows_the_float32_model_and_returns_float32():
+    p = load_params(REPO / "params.yaml")
+    w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], 6, 16))
+    views = [0, 1, 3, 4]
+    torch.manual_seed(0)
+    ref = PixelNeRF(32, 3, 2, 2, 1.0, carve_above=0.02).eval()
+    for blk in ref.blocks:  # blocks start as the identity: give them something to round
+        torch.nn.init.normal_(blk.fc1.weight, std=0.05)
+    low = PixelNeRF(32, 3, 2, 2, 1.0, carve_above=0.02, compute_dtype=torch.bfloat16).eval()
+    low.load_state_dict(ref.state_dict())
+    images = torch.rand(1, 4, 3, 16, 16)
+    masks = torch.from_numpy(np.random.default_rng(0).choice([0, 1, 3], (1, 4, 16, 16)))
+    pts = torch.rand(1, 200, 3) * 0.4 - 0.2 + torch.tensor([0.0, 0.0, 0.2])
+    with torch.no_grad():
+        a = ref.query(ref.encode(images, masks), w2c[views], K[views], (16, 16), pts)
+        fb = low.encode(images, masks)
+        b = low.query(fb, w2c[views], K[views], (16, 16), pts)
+    assert fb.dtype == torch.bfloat16  # the feature maps: half the memory
+    for x, y in zip(a, b, strict=True):
+        assert y.dtype == torch.float32
+        assert float((x - y).norm() / x.norm()) < 0.03
+    # and the float32 model is the one that was always built: no autocast anywhere
+    assert build_model(p.perception.sizes["default"], p.perception, "FluidCubeShake").compute_dtype == torch.float32
+
+
+def test_compute_dtype_enters_the_training_config_only_when_not_float32(synthetic, tmp_path):
+    path, p = synthetic
+    make_trainer(path, p, tmp_path / "d.pt", steps=3).run()
+    assert "compute_dtype" not in torch.load(tmp_path / "d.pt", weights_only=False)["config"]["size"]
+    with pytest.raises(TrainingError, match=r"size.compute_dtype"):
+        make_trainer(path, p, tmp_path / "d.pt", compute_dtype="bfloat16").resume()
+
+
+def test_a_tiny_overfit_in_bfloat16_at_least_halves_the_loss(synthetic, tmp_path):
+    path, p = synthetic
+    torch.set_num_threads(2)
+    tr = make_trainer(path, p, tmp_path / "ck.pt", rays_per_frame=128, compute_dtype="bfloat16")
+    assert tr.model.compute_dtype == torch.bfloat16
+    tr.train_frames = tr.train_frames[:1]
+    tr.size = dataclasses.replace(tr.size, batch_frames=1)
+    for g in tr.optimizer.param_groups:
+        g["lr"] = 2e-3
+    fixed = make_batch(tr.source, tr.train_frames, (0, 1), 256, 0.5, np.random.default_rng(5))
+    with torch.no_grad():
+        before = tr.loss(fixed, None)["total"].item()
+    for _ in range(80):
+        tr.train_step()
+    with torch.no_grad():
+        after = tr.loss(fixed, None)["total"].item()
+    assert all(q.dtype == torch.float32 for q in tr.model.parameters())  # master weights stay float32
+    assert after < 0.5 * before, (before, after)

@@ -144,9 +144,14 @@ class PixelNeRF(nn.Module):
     def __init__(
         self, width: int, blocks: int, combine_block: int, pe_frequencies: int, pe_scale: float,
         encoder_weights: str | None = None, carve_above: float | None = None,
+        compute_dtype: torch.dtype = torch.float32,
     ) -> None:  # fmt: skip
         super().__init__()
         self.carve_above = carve_above
+        # bfloat16: the convolutions and products under autocast (AMX units run them
+        # several times faster than float32 here), the feature maps and the MLP's
+        # activations kept in bfloat16; weights, outputs, compositing and losses float32
+        self.compute_dtype = compute_dtype
         self.encoder = SpatialEncoder(encoder_weights)
         self.pe_frequencies, self.pe_scale, self.combine_block = pe_frequencies, pe_scale, combine_block
         d_in = 3 + 6 * pe_frequencies
@@ -172,14 +177,20 @@ class PixelNeRF(nn.Module):
         pixels' own term."""
         b, v, _, h, w = images.shape
         x = images.flatten(0, 1)
-        f = F.interpolate(self.lin_z(self.encoder(x)), size=(h, w), mode="bilinear", align_corners=False)
-        onehot = F.one_hot(label_to_class(masks.flatten(0, 1)), N_LABELS).permute(0, 3, 1, 2).to(x)
-        f = f + self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
+        with self.autocast():
+            f = F.interpolate(self.lin_z(self.encoder(x)), size=(h, w), mode="bilinear", align_corners=False)
+            onehot = F.one_hot(label_to_class(masks.flatten(0, 1)), N_LABELS).permute(0, 3, 1, 2).to(x)
+            f = f.to(self.compute_dtype) + self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
         if self.carve_above is not None:
-            # the masks' foreground, dilated by a pixel, rides along as a last channel
+            # the masks' foreground, dilated by a pixel, rides along as a last channel (0 or 1: exact in bfloat16)
             fg = F.max_pool2d((masks.flatten(0, 1) > 0).to(x)[:, None], 3, stride=1, padding=1)
-            f = torch.cat([f, fg], 1)
+            f = torch.cat([f, fg.to(f.dtype)], 1)
         return f.permute(0, 2, 3, 1).reshape(b, v, h, w, -1)
+
+    def autocast(self) -> torch.autocast:
+        """The model's compute precision for the ops autocast lowers (a no-op in float32)."""
+        low = self.compute_dtype != torch.float32
+        return torch.autocast(self.background.device.type, dtype=self.compute_dtype, enabled=low)
 
     def encode_frame(self, rgb: np.ndarray, masks: np.ndarray) -> torch.Tensor:
         """``encode`` of one frame's views as stored: rgb (V, H, W, 3) and masks (V, H, W)
@@ -197,16 +208,17 @@ class PixelNeRF(nn.Module):
         width, height = image_size
         uv, _ = project_points(points, world_to_camera, K)
         z = sample_features(feats, uv, width, height)  # (B, V, P, combine_block * W)
-        h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))[:, None]  # (B, 1, P, W)
-        for i, block in enumerate(self.blocks):
-            if i == self.combine_block:
+        with self.autocast():
+            h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))[:, None]  # (B, 1, P, W)
+            for i, block in enumerate(self.blocks):
+                if i == self.combine_block:
+                    h = h.mean(1)  # pool the views
+                if i < self.combine_block:
+                    h = h + z[..., i * self.width : (i + 1) * self.width]
+                h = block(h)
+            if self.combine_block == len(self.blocks):
                 h = h.mean(1)  # pool the views
-            if i < self.combine_block:
-                h = h + z[..., i * self.width : (i + 1) * self.width]
-            h = block(h)
-        if self.combine_block == len(self.blocks):
-            h = h.mean(1)  # pool the views
-        out = self.head(F.relu(h))
+            out = self.head(F.relu(h)).float()
         sigma = F.softplus(out[..., 3] - 1.0)
         if self.carve_above is not None:
             # visual hull: above the table, a point on the background of any input view is empty
@@ -225,4 +237,5 @@ def build_model(size, perception, scene: str) -> PixelNeRF:
     return PixelNeRF(
         size.width, size.blocks, size.combine_block, perception.pe_frequencies, perception.pe_scale,
         perception.encoder_weights or None, carve_above=CARVE_ABOVE if perception.mask_carving[scene] else None,
+        compute_dtype=getattr(torch, size.compute_dtype),
     )  # fmt: skip

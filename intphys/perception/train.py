@@ -44,6 +44,8 @@ def training_config(p: Params, scene: str, width: int, height: int) -> dict[str,
     size = dataclasses.asdict(p.perception.sizes[p.scale])
     for k in RESUMABLE:
         size.pop(k)
+    if size["compute_dtype"] == "float32":  # as every checkpoint before the key was trained: they stay valid
+        size.pop("compute_dtype")
     return {
         "scene": scene,
         "seed": p.seed,

@@ -106,16 +106,15 @@ def main() -> None:
     t_low, _ = time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])
     t_paper = min(t_paper, time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # both twice,
     t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
+    pts = st_paper.grid.centres()
+    dense = []
     with torch.no_grad():
-        feats = big.encode_frame(rgb[frames[0], views], masks[frames[0], views])
-        pts = st_paper.grid.centres()
-        t0 = time.perf_counter()
-        query_field(big, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
-        t_dense = time.perf_counter() - t0
-        feats = low.encode_frame(rgb[frames[0], views], masks[frames[0], views])
-        t0 = time.perf_counter()
-        query_field(low, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
-        t_dense_low = time.perf_counter() - t0
+        for m in (big, low):
+            feats = m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
+            t0 = time.perf_counter()
+            query_field(m, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
+            dense.append(time.perf_counter() - t0)
+    t_dense, t_dense_low = dense
     report["paper"] = {
         "grid": [n, n, n],
         "model": {"width": 512, "blocks": 5, "combine_block": 3, "views": len(views)},

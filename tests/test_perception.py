@@ -223,10 +223,12 @@ def test_batches_draw_foreground_rays_from_target_views(synthetic):
         np.testing.assert_allclose(b.rgb[0, k].numpy(), rgb[v, r, c] / 255.0, atol=1e-6)
 
 
-def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path):
+@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
+def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path, compute_dtype):
     path, p = synthetic
     torch.set_num_threads(2)
-    tr = make_trainer(path, p, tmp_path / "ck.pt", rays_per_frame=128)
+    tr = make_trainer(path, p, tmp_path / "ck.pt", rays_per_frame=128, compute_dtype=compute_dtype)
+    assert tr.model.compute_dtype == getattr(torch, compute_dtype)
     tr.train_frames = tr.train_frames[:1]  # one frame: two input views of 16 x 16, the other four the targets
     tr.size = dataclasses.replace(tr.size, batch_frames=1)
     for g in tr.optimizer.param_groups:
@@ -238,6 +240,7 @@ def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path):
         tr.train_step()
     with torch.no_grad():
         after = tr.loss(fixed, None)["total"].item()
+    assert all(q.dtype == torch.float32 for q in tr.model.parameters())  # master weights stay float32
     assert after < 0.5 * before, (before, after)
 
 
@@ -341,23 +344,3 @@ def test_compute_dtype_enters_the_training_config_only_when_not_float32(syntheti
     assert "compute_dtype" not in torch.load(tmp_path / "d.pt", weights_only=False)["config"]["size"]
     with pytest.raises(TrainingError, match=r"size.compute_dtype"):
         make_trainer(path, p, tmp_path / "d.pt", compute_dtype="bfloat16").resume()
-
-
-def test_a_tiny_overfit_in_bfloat16_at_least_halves_the_loss(synthetic, tmp_path):
-    path, p = synthetic
-    torch.set_num_threads(2)
-    tr = make_trainer(path, p, tmp_path / "ck.pt", rays_per_frame=128, compute_dtype="bfloat16")
-    assert tr.model.compute_dtype == torch.bfloat16
-    tr.train_frames = tr.train_frames[:1]
-    tr.size = dataclasses.replace(tr.size, batch_frames=1)
-    for g in tr.optimizer.param_groups:
-        g["lr"] = 2e-3
-    fixed = make_batch(tr.source, tr.train_frames, (0, 1), 256, 0.5, np.random.default_rng(5))
-    with torch.no_grad():
-        before = tr.loss(fixed, None)["total"].item()
-    for _ in range(80):
-        tr.train_step()
-    with torch.no_grad():
-        after = tr.loss(fixed, None)["total"].item()
-    assert all(q.dtype == torch.float32 for q in tr.model.parameters())  # master weights stay float32
-    assert after < 0.5 * before, (before, after)

@@ -181,7 +181,7 @@ perception:
   pe_frequencies: 6                 # pixelNeRF's positional encoding
   pe_scale: 1.0
   lr_factor: 0.2                    # reduce by 80% ...
-  lr_patience: 3                    # ... after 3 validation checks without improvement
+  lr_patience: 36                   # ... after 36 stalled checks: 3 epochs of the default scale, as the paper (README)
   label_loss_weight: 0.05
   foreground_fraction: 0.5
   val_frame_stride: 10
@@ -189,7 +189,7 @@ perception:
     tiny: {width: 32, blocks: 2, combine_block: 1, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 5.0e-4,
            val_every: 25, checkpoint_every: 50, eval_frames_per_trajectory: 1, compute_dtype: float32}
     default: {width: 96, blocks: 4, combine_block: 2, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, fine_samples_per_ray: 0, learning_rate: 5.0e-4,
-              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: float32}
+              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: bfloat16}
     paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, fine_samples_per_ray: 64, learning_rate: 1.0e-4,
             val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10, compute_dtype: float32}
 

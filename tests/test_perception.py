@@ -334,8 +334,9 @@ def test_bfloat16_compute_follows_the_float32_model_and_returns_float32():
     for x, y in zip(a, b, strict=True):
         assert y.dtype == torch.float32
         assert float((x - y).norm() / x.norm()) < 0.03
-    # and the float32 model is the one that was always built: no autocast anywhere
-    assert build_model(p.perception.sizes["default"], p.perception, "FluidCubeShake").compute_dtype == torch.float32
+    # and a float32 size builds the model that was always built: no autocast anywhere
+    fp32 = dataclasses.replace(p.perception.sizes["default"], compute_dtype="float32")
+    assert build_model(fp32, p.perception, "FluidCubeShake").compute_dtype == torch.float32
 
 
 def test_compute_dtype_enters_the_training_config_only_when_not_float32(synthetic, tmp_path):

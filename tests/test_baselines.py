@@ -56,8 +56,16 @@ def synthetic(tmp_path_factory) -> tuple[Path, object, dict]:
     return path, dataclasses.replace(p, scale="tiny", baselines=bp, perception=per), actions
 
 
-def make_trainer(synth, model: str, ckpt: Path, **size_fields) -> Trainer:
+def with_compute_dtype(p, dtype: str):
+    """``p`` with the tiny perception size (whose precision the baselines take) in ``dtype``."""
+    size = dataclasses.replace(p.perception.sizes["tiny"], compute_dtype=dtype)
+    return dataclasses.replace(p, perception=dataclasses.replace(p.perception, sizes={**p.perception.sizes,
+                                                                                      "tiny": size}))  # fmt: skip
+
+
+def make_trainer(synth, model: str, ckpt: Path, compute_dtype: str = "float32", **size_fields) -> Trainer:
     path, p, actions = synth
+    p = with_compute_dtype(p, compute_dtype)
     if size_fields:
         size = dataclasses.replace(p.baselines.sizes["tiny"], **size_fields)
         p = dataclasses.replace(p, baselines=dataclasses.replace(p.baselines, sizes={**p.baselines.sizes,
@@ -103,10 +111,13 @@ def test_nerfdy_has_the_fields_interface_for_rendering_and_extraction(synthetic,
         assert len(pts) > 0 and (labels == 1).all()
 
 
+@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 @pytest.mark.parametrize("model", ["nerfdy", "ae"])
-def test_each_baseline_overfits_a_tiny_case(synthetic, tmp_path, model):
+def test_each_baseline_overfits_a_tiny_case(synthetic, tmp_path, model, compute_dtype):
     torch.set_num_threads(2)
-    tr = make_trainer(synthetic, model, tmp_path / f"{model}.pt", rays_per_frame=128, batch_frames=1, val_every=1000)
+    tr = make_trainer(synthetic, model, tmp_path / f"{model}.pt", compute_dtype, rays_per_frame=128, batch_frames=1,
+                      val_every=1000)  # fmt: skip
+    assert tr.model.compute_dtype == getattr(torch, compute_dtype)
     tr.train_frames = tr.train_frames[:1]
     for g in tr.optimizer.param_groups:
         g["lr"] = 3e-3
@@ -124,6 +135,36 @@ def test_each_baseline_overfits_a_tiny_case(synthetic, tmp_path, model):
     with torch.no_grad():
         after = tr.recon_loss(tr.train_frames, None, fixed)["rgb"].item()
     assert after < 0.5 * before, (before, after)
+    assert all(q.dtype == torch.float32 for q in tr.model.parameters())  # bfloat16 computes; the weights stay
+
+
+@pytest.mark.parametrize("model", ["nerfdy", "ae"])
+def test_the_baselines_compute_at_the_perception_precision(synthetic, tmp_path, model):
+    """In bfloat16 (the perception size's ``compute_dtype``) each baseline gives its
+    float32 outputs within 3%, as float32; the precision enters the training config only
+    when not float32, so a float32 checkpoint refuses to load under bfloat16."""
+    ref = make_trainer(synthetic, model, tmp_path / "f.pt")
+    low = make_trainer(synthetic, model, tmp_path / "b.pt", "bfloat16")
+    assert "compute_dtype" not in ref.config["size"] and low.config["size"]["compute_dtype"] == "bfloat16"
+    low.model.load_state_dict(ref.model.state_dict())
+    ref.model.eval(), low.model.eval()
+    with torch.no_grad():
+        rgb, mask = ref.source.get(FrameRef("000000", 3))
+        za, zb = ref.model.encode_frame(rgb[[0, 1]], mask[[0, 1]]), low.model.encode_frame(rgb[[0, 1]], mask[[0, 1]])
+        pairs = [(za, zb)]
+        if model == "nerfdy":
+            pts = torch.rand(1, 200, 3, generator=torch.Generator().manual_seed(0)) - 0.5
+            pairs += list(zip(ref.model.query(za, None, None, None, pts), low.model.query(za, None, None, None, pts),
+                              strict=True))  # fmt: skip
+        else:
+            views = torch.tensor([[2, 5]])
+            pairs.append((ref.model.decode(za, views), low.model.decode(za, views)))
+    for a, b in pairs:
+        assert b.dtype == torch.float32
+        assert float((a - b).norm() / a.norm()) < 0.03
+    ref.run()
+    with pytest.raises(TrainingError, match=r"size.compute_dtype"):
+        make_trainer(synthetic, model, tmp_path / "f.pt", "bfloat16").resume()
 
 
 def test_the_latent_dynamics_learns_the_action_driven_motion(synthetic, tmp_path):

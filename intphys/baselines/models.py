@@ -11,6 +11,11 @@ multi-view encoder). They differ in the decoder:
 - AE: a deconvolutional network that renders the image a queried camera sees.
 The latent dynamics model steps the latent by the known motion of the shapes (the
 actions): z_{t+1} = z_t + f(z_t, a_t).
+
+Both compute at the perception module's precision (``compute_dtype``): in bfloat16 the
+encoder's convolutions, the field's products and the AE's deconvolutions run under
+autocast, with float32 weights, latents, outputs and losses, as ``PixelNeRF`` does; so
+the baselines get the same kind of compute as ours.
 """
 
 from __future__ import annotations
@@ -69,17 +74,25 @@ class _LatentModel(nn.Module):
     """What both baselines share: the encoder, the cameras it was built for, the dynamics."""
 
     def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
-                 input_views: list[int], image_size: tuple[int, int]) -> None:  # fmt: skip
+                 input_views: list[int], image_size: tuple[int, int],
+                 compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
         super().__init__()
+        self.compute_dtype = compute_dtype
         self.encoder = ViewEncoder(tuple(channels), latent)
         self.dynamics = LatentDynamics(latent, action, dyn_hidden)
         self.register_buffer("cameras", cameras)  # (V, 16) every view's code
         self.input_views = list(input_views)
         self.image_size = image_size  # (width, height)
 
+    def autocast(self) -> torch.autocast:
+        """The model's compute precision for the ops autocast lowers (a no-op in float32)."""
+        low = self.compute_dtype != torch.float32
+        return torch.autocast(self.cameras.device.type, dtype=self.compute_dtype, enabled=low)
+
     def encode(self, images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
-        """Input views (B, Vin, 3, H, W), masks (B, Vin, H, W) -> latents (B, D)."""
-        return self.encoder(images, masks, self.cameras[self.input_views])
+        """Input views (B, Vin, 3, H, W), masks (B, Vin, H, W) -> latents (B, D), float32."""
+        with self.autocast():
+            return self.encoder(images, masks, self.cameras[self.input_views]).float()
 
     def encode_frame(self, rgb: np.ndarray, masks: np.ndarray) -> torch.Tensor:
         """``encode`` of one frame's input views as stored, uint8 (Vin, H, W, 3) and (Vin, H, W) -> (1, D)."""
@@ -95,8 +108,8 @@ class NeRFDy(_LatentModel):
 
     def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
                  input_views: list[int], image_size: tuple[int, int], width: int, blocks: int,
-                 pe_frequencies: int, pe_scale: float) -> None:  # fmt: skip
-        super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size)
+                 pe_frequencies: int, pe_scale: float, compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
+        super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size, compute_dtype)
         self.pe_frequencies, self.pe_scale = pe_frequencies, pe_scale
         self.lin_in = nn.Linear(3 + 6 * pe_frequencies, width)
         self.lin_z = nn.ModuleList(nn.Linear(latent, width) for _ in range(blocks))  # the latent enters every block
@@ -106,10 +119,11 @@ class NeRFDy(_LatentModel):
 
     def query(self, feats: torch.Tensor, world_to_camera, K, image_size, points: torch.Tensor):
         """latents ``feats`` (B, D), points (B, P, 3) -> colour (B, P, 3), density (B, P), label logits."""
-        h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))
-        for lin_z, block in zip(self.lin_z, self.blocks, strict=True):
-            h = block(h + lin_z(feats)[:, None])
-        out = self.head(F.relu(h))
+        with self.autocast():
+            h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))
+            for lin_z, block in zip(self.lin_z, self.blocks, strict=True):
+                h = block(h + lin_z(feats)[:, None])
+            out = self.head(F.relu(h)).float()
         return torch.sigmoid(out[..., :3]), F.softplus(out[..., 3] - 1.0), out[..., 4:]
 
 
@@ -117,8 +131,9 @@ class AutoEncoder(_LatentModel):
     """The GQN-like autoencoder: the latent and a queried camera -> that camera's image."""
 
     def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
-                 input_views: list[int], image_size: tuple[int, int]) -> None:  # fmt: skip
-        super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size)
+                 input_views: list[int], image_size: tuple[int, int],
+                 compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
+        super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size, compute_dtype)
         self.c0 = channels[-1]
         self.fc = nn.Sequential(nn.Linear(latent + 16, 2 * latent), nn.ReLU(), nn.Linear(2 * latent, self.c0 * 16))
         ups, c_in = [], self.c0
@@ -132,7 +147,8 @@ class AutoEncoder(_LatentModel):
         """latents (B, D), view indices (B, T) -> images (B, T, 3, H, W) in [0, 1]."""
         b, t = views.shape
         x = torch.cat([z[:, None].expand(-1, t, -1), self.cameras[views]], -1).flatten(0, 1)
-        x = self.deconv(F.relu(self.fc(x)).reshape(b * t, self.c0, 4, 4))
+        with self.autocast():
+            x = self.deconv(F.relu(self.fc(x)).reshape(b * t, self.c0, 4, 4)).float()
         w, h = self.image_size
         x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
         return torch.sigmoid(x).reshape(b, t, 3, h, w)

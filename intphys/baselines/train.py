@@ -69,6 +69,9 @@ def training_config(p: Params, scene: str, model: str, width: int, height: int) 
     size = dataclasses.asdict(p.baselines.sizes[p.scale])
     size.pop("checkpoint_every")
     pp = p.perception
+    dtype = pp.sizes[p.scale].compute_dtype
+    if dtype != "float32":  # the models as they were before the precision: float32 checkpoints stay valid
+        size["compute_dtype"] = dtype
     return _plain({"scene": scene, "model": model, "seed": p.seed, "scale": p.scale, "image_size": [width, height],
                    "baselines": bp, "size": size, "input_views": list(pp.input_views),
                    "bounds": list(pp.bounds[scene]), "pe_frequencies": pp.pe_frequencies, "pe_scale": pp.pe_scale,
@@ -79,12 +82,14 @@ def training_config(p: Params, scene: str, model: str, width: int, height: int) 
 def build_model(p: Params, scene: str, model: str, w2c: torch.Tensor, K: torch.Tensor, width: int, height: int,
                 action_dim: int) -> NeRFDy | AutoEncoder:  # fmt: skip
     bp, size = p.baselines, p.baselines.sizes[p.scale]
+    dtype = getattr(torch, p.perception.sizes[p.scale].compute_dtype)  # the same compute as ours
     common = (bp.encoder_channels, size.latent, action_dim, bp.dynamics_hidden, camera_code(w2c, K, width),
               list(p.perception.input_views), (width, height))  # fmt: skip
     if model == "nerfdy":
-        return NeRFDy(*common, size.nerf_width, size.nerf_blocks, p.perception.pe_frequencies, p.perception.pe_scale)
+        return NeRFDy(*common, size.nerf_width, size.nerf_blocks, p.perception.pe_frequencies, p.perception.pe_scale,
+                      dtype)  # fmt: skip
     if model == "ae":
-        return AutoEncoder(*common)
+        return AutoEncoder(*common, dtype)
     raise ValueError(f"unknown baseline {model!r}; expected one of {MODELS}")
 
 

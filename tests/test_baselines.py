@@ -183,6 +183,25 @@ def test_the_latent_dynamics_learns_the_action_driven_motion(synthetic, tmp_path
     assert after < 0.5 * before, (before, after)
 
 
+def test_the_batched_latent_dynamics_loss_equals_the_window_by_window_one(synthetic, tmp_path):
+    """``dynamics_loss`` gathers a batch's latents and actions from tables; the naive one
+    stacks them window by window: the same loss and gradients, bit for bit."""
+    tr = make_trainer(synthetic, "nerfdy", tmp_path / "g.pt", dynamics_rollout_steps=3)
+    with torch.no_grad():
+        for q in tr.model.dynamics.parameters():
+            q.normal_(0.0, 0.1)  # the last layer starts at zero
+    windows = tr.windows(val=False)[::2]
+    grads = []
+    for loss_fn in (tr.dynamics_loss, tr.dynamics_loss_naive):
+        tr.model.zero_grad()
+        loss = loss_fn(windows)
+        loss.backward()
+        grads.append((loss.detach(), [q.grad.clone() for q in tr.model.dynamics.parameters()]))
+    (a, ga), (b, gb) = grads
+    assert a > 0 and torch.equal(a, b)
+    assert all(torch.equal(x, y) for x, y in zip(ga, gb, strict=True))
+
+
 def test_resumed_training_through_both_phases_reaches_the_same_weights(synthetic, tmp_path):
     torch.set_num_threads(1)
     straight = make_trainer(synthetic, "nerfdy", tmp_path / "a.pt")

@@ -179,6 +179,7 @@ class Trainer:
         self.val_batch = make_batch(self.source, self.val_refs, p.perception.input_views, 4 * self.size.rays_per_frame,
                                     p.perception.foreground_fraction, vrng).to(dev)  # fmt: skip
         self._latents: dict[str, torch.Tensor] | None = None
+        self._tables: tuple | None = None
 
     def elapsed(self) -> float | None:
         """Training seconds of all runs up to now (None when an earlier run's are unknown)."""
@@ -247,8 +248,32 @@ class Trainer:
         a = torch.from_numpy(self.actions[traj][t]).to(self.device)
         return (a - self.model.action_mean) / self.model.action_std
 
+    def tables(self) -> tuple[dict[str, int], torch.Tensor, torch.Tensor]:
+        """(trajectory -> row, latents (T, F, D), standardised actions (T, F, A)) of the
+        training trajectories: a batch of windows is then two gathers per rollout step,
+        not two stacks of 32 rows each (the phase's steps were mostly Python)."""
+        if self._tables is None or self._tables[1] is not self.latents():
+            zs = self.latents()
+            trajs = list(zs)
+            acts = torch.stack([self.action(tr, np.arange(len(zs[tr]))) for tr in trajs])
+            self._tables = ({tr: i for i, tr in enumerate(trajs)}, zs, torch.stack([zs[tr] for tr in trajs]), acts)
+        rows, _, z, a = self._tables
+        return rows, z, a
+
     def dynamics_loss(self, windows: list[tuple[str, int]]) -> torch.Tensor:
         """Summed over the rollout's steps, mean over windows: |z_hat_{t+k} - z_{t+k}|^2 / D."""
+        rows, zs, acts = self.tables()
+        ti = torch.tensor([rows[tr] for tr, _ in windows], device=zs.device)
+        t0 = torch.tensor([t for _, t in windows], device=zs.device)
+        z = zs[ti, t0]
+        loss = z.new_zeros(())
+        for k in range(self.size.dynamics_rollout_steps):
+            z = self.model.dynamics(z, acts[ti, t0 + k])
+            loss = loss + torch.mean((z - zs[ti, t0 + k + 1]) ** 2)
+        return loss
+
+    def dynamics_loss_naive(self, windows: list[tuple[str, int]]) -> torch.Tensor:
+        """``dynamics_loss`` window by window (the reference the tests hold it to)."""
         zs = self.latents()
         k_max = self.size.dynamics_rollout_steps
         z = torch.stack([zs[tr][t] for tr, t in windows])

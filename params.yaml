@@ -181,7 +181,7 @@ perception:
   pe_frequencies: 6                 # pixelNeRF's positional encoding
   pe_scale: 1.0
   lr_factor: 0.2                    # reduce by 80% ...
-  lr_patience: 36                   # ... after 36 stalled checks: 3 epochs of the default scale, as the paper (README)
+  lr_patience: 3                    # ... after 3 validation checks without improvement (36 tried: README)
   label_loss_weight: 0.05
   foreground_fraction: 0.5
   val_frame_stride: 10

@@ -219,7 +219,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"- Baselines: the same {bsize.steps} representation steps of {bsize.batch_frames} frames (NeRF-dy: "
         f"{bsize.rays_per_frame} rays x {bsize.samples_per_ray} samples per frame, width {bsize.nerf_width}, "
         f"{bsize.nerf_blocks} blocks; the AE decodes whole target views), then {bsize.dynamics_steps} steps of the "
-        f"latent dynamics ({bsize.dynamics_rollout_steps}-step rollouts); latent size {bsize.latent}.",
+        f"latent dynamics ({bsize.dynamics_rollout_steps}-step rollouts); latent size {bsize.latent}; in "
+        f"{size.compute_dtype}, as ours.",
         f"- Points: which cube a cube cell belongs to, from {cube_source} (`points.cube_labels: "
         f"{p.points.cube_labels}`).",
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from intphys.perception.model import N_LABELS, ResnetBlock, label_to_class, positional_encoding
+from intphys.perception.model import N_LABELS, ResnetBlock, compute_autocast, label_to_class, positional_encoding
 
 
 def camera_code(world_to_camera: torch.Tensor, K: torch.Tensor, width: int) -> torch.Tensor:
@@ -85,9 +85,7 @@ class _LatentModel(nn.Module):
         self.image_size = image_size  # (width, height)
 
     def autocast(self) -> torch.autocast:
-        """The model's compute precision for the ops autocast lowers (a no-op in float32)."""
-        low = self.compute_dtype != torch.float32
-        return torch.autocast(self.cameras.device.type, dtype=self.compute_dtype, enabled=low)
+        return compute_autocast(self.cameras.device.type, self.compute_dtype)
 
     def encode(self, images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """Input views (B, Vin, 3, H, W), masks (B, Vin, H, W) -> latents (B, D), float32."""

@@ -252,13 +252,11 @@ class Trainer:
         """(trajectory -> row, latents (T, F, D), standardised actions (T, F, A)) of the
         training trajectories: a batch of windows is then two gathers per rollout step,
         not two stacks of 32 rows each (the phase's steps were mostly Python)."""
-        if self._tables is None or self._tables[1] is not self.latents():
+        if self._tables is None:  # built once, as the latents it stacks
             zs = self.latents()
-            trajs = list(zs)
-            acts = torch.stack([self.action(tr, np.arange(len(zs[tr]))) for tr in trajs])
-            self._tables = ({tr: i for i, tr in enumerate(trajs)}, zs, torch.stack([zs[tr] for tr in trajs]), acts)
-        rows, _, z, a = self._tables
-        return rows, z, a
+            acts = torch.stack([self.action(tr, np.arange(len(zs[tr]))) for tr in zs])
+            self._tables = ({tr: i for i, tr in enumerate(zs)}, torch.stack(list(zs.values())), acts)
+        return self._tables
 
     def dynamics_loss(self, windows: list[tuple[str, int]]) -> torch.Tensor:
         """Summed over the rollout's steps, mean over windows: |z_hat_{t+k} - z_{t+k}|^2 / D."""

@@ -140,6 +140,11 @@ class ResnetBlock(nn.Module):
         return x + self.fc1(F.relu(self.fc0(F.relu(x))))
 
 
+def compute_autocast(device_type: str, dtype: torch.dtype) -> torch.autocast:
+    """A model's compute precision for the ops autocast lowers (a no-op in float32)."""
+    return torch.autocast(device_type, dtype=dtype, enabled=dtype != torch.float32)
+
+
 class PixelNeRF(nn.Module):
     def __init__(
         self, width: int, blocks: int, combine_block: int, pe_frequencies: int, pe_scale: float,
@@ -188,9 +193,7 @@ class PixelNeRF(nn.Module):
         return f.permute(0, 2, 3, 1).reshape(b, v, h, w, -1)
 
     def autocast(self) -> torch.autocast:
-        """The model's compute precision for the ops autocast lowers (a no-op in float32)."""
-        low = self.compute_dtype != torch.float32
-        return torch.autocast(self.background.device.type, dtype=self.compute_dtype, enabled=low)
+        return compute_autocast(self.background.device.type, self.compute_dtype)
 
     def encode_frame(self, rgb: np.ndarray, masks: np.ndarray) -> torch.Tensor:
         """``encode`` of one frame's views as stored: rgb (V, H, W, 3) and masks (V, H, W)

@@ -269,9 +269,9 @@ dynamics:
     tiny: {epochs: {FluidPour: 2, FluidCubeShake: 2, GranularPush: 2}, batch_size: 2, learning_rate: 1.0e-3,
            window_stride: 1, val_every: 10, checkpoint_every: 10,
            val_trajectories_per_setting: 0}   # tiny: one training trajectory per setting
-    default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 8}, batch_size: 4, learning_rate: 5.0e-4,
+    default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 20}, batch_size: 4, learning_rate: 5.0e-4,
               window_stride: 1, val_every: 250, checkpoint_every: 50,
-              val_trajectories_per_setting: 1}   # GranularPush 8 (was 20): validation Chamfer 0.01935 against 0.01920, 2 h budget (README)
+              val_trajectories_per_setting: 1}
     paper: {epochs: {FluidPour: 20, FluidCubeShake: 30, GranularPush: 40}, batch_size: 4, learning_rate: 1.0e-4,
             window_stride: 1, val_every: 2000, checkpoint_every: 2000,
             val_trajectories_per_setting: 5}

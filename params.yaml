@@ -151,10 +151,11 @@ render:
     fluid_surface: {cell_spacings: 0.5, smoothing_spacings: 0.4, level: 0.3}   # a lone drop: radius 0.62 spacings, its volume
     granular_radius_spacings: 0.5
     sphere_subdivisions: 0          # 20-triangle grains: 4x fewer triangles than 1, same masks
+    shape_opacity: {FluidPour: 0.3, FluidCubeShake: 1.0, GranularPush: 1.0}   # glass cups: the water inside them is seen
   colour_prior:                     # OpenCV HSV (hue 0-179); a lower hue bound above the upper wraps
     fluid: {hue: [95, 125], saturation: [80, 255], value: [40, 255]}
     granular: {hue: [8, 21], saturation: [80, 255], value: [40, 255]}
-    shapes: {hue: [128, 150], saturation: [60, 255], value: [40, 255]}
+    shapes: {hue: [128, 150], saturation: [15, 255], value: [40, 255]}   # 15: glass over the table is pale
     cubes:
       - {hue: [170, 6], saturation: [100, 255], value: [40, 255]}
       - {hue: [45, 80], saturation: [80, 255], value: [40, 255]}

@@ -345,6 +345,9 @@ class AppearanceParams:
     """Radius of a drawn grain, in particle spacings."""
     sphere_subdivisions: int
     """Icosphere subdivisions of a grain (0: 20 triangles; each step x4)."""
+    shape_opacity: dict[SceneName, float]
+    """Alpha of the shapes' colour per scene, in (0, 1]: below 1 they are glass, drawn
+    over what lies behind them, so water inside a cup is seen (as in FleX's renders)."""
 
     def _validate(self, key: str) -> None:
         named = ("background_rgb", "table_rgb", "fluid_rgb", "granular_rgb", "shape_rgb")
@@ -360,6 +363,10 @@ class AppearanceParams:
         if not 0 <= self.sphere_subdivisions <= 3:
             got = self.sphere_subdivisions
             raise ConfigError(f"{key}.sphere_subdivisions: expected an integer in [0, 3], got {got}")
+        _require(self.shape_opacity, SCENES, f"{key}.shape_opacity")
+        for scene, alpha in self.shape_opacity.items():
+            if not 0 < alpha <= 1:
+                raise ConfigError(f"{key}.shape_opacity.{scene}: expected a number in (0, 1], got {alpha}")
 
 
 @dataclass(frozen=True)

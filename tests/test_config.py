@@ -534,11 +534,27 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             [0.8, 0.35],
             "scenes.FluidCubeShake.actions.segment_s: expected [min, max] with 0 < min <= max, got [0.8, 0.35]",
         ),
+        (
+            "render.appearance.shape_opacity.FluidPour",
+            0.0,
+            "render.appearance.shape_opacity.FluidPour: expected a number in (0, 1], got 0.0",
+        ),
+        (
+            "render.appearance.shape_opacity.GranularPush",
+            1.5,
+            "render.appearance.shape_opacity.GranularPush: expected a number in (0, 1], got 1.5",
+        ),
     ],
 )
 def test_impossible_value(tmp_path, dotted, value, expected):
     path = write_params(tmp_path, set_key(dotted, value))
     with pytest.raises(ConfigError, match=re.escape(expected)):
+        load_params(path)
+
+
+def test_shape_opacity_needs_every_scene(tmp_path):
+    path = write_params(tmp_path, delete_key("render.appearance.shape_opacity.FluidCubeShake"))
+    with pytest.raises(ConfigError, match=re.escape("render.appearance.shape_opacity.FluidCubeShake: missing")):
         load_params(path)
 
 

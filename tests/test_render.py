@@ -155,6 +155,37 @@ def test_projected_particles_land_on_their_own_label(tiny_repo, renders, scene):
         assert good / total >= 0.95, (L.label_name(lb), good, total)
 
 
+# --- glass shapes ------------------------------------------------------------------------
+def _fluid_pixels_at_start(p, traj) -> tuple[int, int]:
+    """Fluid pixels in the colour prior's mask and in the true segmentation, first frame."""
+    from intphys.render.run import make_renderer, set_rasteriser_threads
+
+    set_rasteriser_threads(1)
+    renderer = make_renderer(p, "FluidPour")
+    try:
+        renderer.begin(traj)
+        rgb, seg = renderer.render(0)
+    finally:
+        renderer.close()
+    mask = colour_mask(rgb, prior_ranges(p.render.colour_prior, "FluidPour"))
+    return int((mask == L.FLUID).sum()), int((seg == L.FLUID).sum())
+
+
+def test_water_in_a_glass_cup_is_seen_and_hidden_by_an_opaque_one(tiny_repo):
+    """FluidPour's first frame holds all the water in the cup: through glass both the mask
+    and the truth show it; with the cup opaque (opacity 1) neither does."""
+    p = load_params(tiny_repo / "params.yaml")
+    assert p.render.appearance.shape_opacity["FluidPour"] < 1.0
+    sim = open_sim(tiny_repo / "data" / "sim" / "FluidPour.zarr", "FluidPour")
+    traj = read_trajectory(sim, trajectory_ids(sim)[0])
+    glass_mask, glass_seg = _fluid_pixels_at_start(p, traj)
+    assert glass_seg >= 20 and glass_mask >= 0.9 * glass_seg, (glass_mask, glass_seg)
+    opacity = {**p.render.appearance.shape_opacity, "FluidPour": 1.0}
+    look = dataclasses.replace(p.render.appearance, shape_opacity=opacity)
+    opaque = dataclasses.replace(p, render=dataclasses.replace(p.render, appearance=look))
+    assert _fluid_pixels_at_start(opaque, traj) == (0, 0)
+
+
 # --- repeatability and interruption ----------------------------------------------------
 def test_same_inputs_same_bytes_for_any_worker_count(tiny_repo, renders, tmp_path):
     text = (tiny_repo / "params.yaml").read_text()

@@ -2,8 +2,10 @@
 
 One ``FrameRenderer`` holds one GL context (EGL; Mesa's llvmpipe on a CPU) and renders
 every view of a frame twice: shaded colour for ``rgb`` and flat labels for the true
-``segmentation``. The shapes and the table are built once per trajectory and only moved
-per frame; the water surface and the granular instances are rebuilt per frame.
+``segmentation``. Shapes may be glass (``shape_opacity`` < 1): blended over what lies
+behind them, as FleX draws its cups, so the water inside a cup is seen. The shapes and
+the table are built once per trajectory and only moved per frame; the water surface and
+the granular instances are rebuilt per frame.
 """
 
 from __future__ import annotations
@@ -44,9 +46,12 @@ def _pyrender():
     return pyrender
 
 
-def _material(pyrender, rgb: tuple[int, int, int]):
-    c = [v / 255.0 for v in rgb] + [1.0]
-    return pyrender.MetallicRoughnessMaterial(baseColorFactor=c, metallicFactor=0.0, roughnessFactor=1.0)
+def _material(pyrender, rgb: tuple[int, int, int], alpha: float = 1.0):
+    c = [v / 255.0 for v in rgb] + [alpha]
+    mode = "BLEND" if alpha < 1.0 else "OPAQUE"
+    return pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=c, metallicFactor=0.0, roughnessFactor=1.0, alphaMode=mode
+    )
 
 
 class FrameRenderer:
@@ -63,9 +68,11 @@ class FrameRenderer:
         intrinsics: np.ndarray,
         look: AppearanceParams,
         table_size_xy: tuple[float, float],
+        shape_opacity: float = 1.0,
     ) -> None:
         self.pyrender = _pyrender()
         self.width, self.height, self.look = width, height, look
+        self.shape_opacity = float(shape_opacity)
         self.world_to_camera, self.K = np.asarray(world_to_camera), np.asarray(intrinsics)
         self.table_size_xy = table_size_xy
         self.gl = self.pyrender.OffscreenRenderer(width, height)
@@ -104,7 +111,7 @@ class FrameRenderer:
         # shapes: one mesh per shape (its boxes merged: fewer draws), posed each frame
         self.shape_nodes = []
         boxes = np.asarray(traj["shapes/boxes"], np.float64)
-        shape_mat = _material(pr, look.shape_rgb)
+        shape_mat = _material(pr, look.shape_rgb, self.shape_opacity)
         for shape in np.unique(boxes[:, 0]).astype(int):
             parts = []
             for row in boxes[boxes[:, 0] == shape]:
@@ -180,7 +187,9 @@ class FrameRenderer:
     # --- rendering ----------------------------------------------------------------
     def render(self, f: int, depth: bool = False) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, ...]:
         """Frame ``f`` from every camera: rgb (V, H, W, 3) uint8, segmentation (V, H, W)
-        uint8 and, if asked, depth (V, H, W) float32 along the view (0 where empty)."""
+        uint8 and, if asked, depth (V, H, W) float32 along the view (0 where empty; glass
+        included). Under glass shapes the segmentation shows what is seen through them: an
+        object behind the glass keeps its label, the shape's label covers the rest."""
         pr = self.pyrender
         self._set_frame(f)
         seg_map = {node: np.full(3, label, np.uint8) for node, label in self.labels.items()}
@@ -188,11 +197,20 @@ class FrameRenderer:
         rgb = np.zeros((v, self.height, self.width, 3), np.uint8)
         seg = np.zeros((v, self.height, self.width), np.uint8)
         dep = np.zeros((v, self.height, self.width), np.float32)
+        glass = self.shape_opacity < 1.0
+        if glass:  # objects first, glass shapes alone after: an object seen through glass is the object
+            shapes = {node for node, _ in self.shape_nodes}
+            seg_map = {node: c for node, c in seg_map.items() if node not in shapes}
+            glass_map = {node: np.full(3, L.SHAPE, np.uint8) for node in shapes}
         for i in range(v):
             self._aim(i)
             color, d = self.gl.render(self.scene, flags=pr.RenderFlags.NONE)
             labels, _ = self.gl.render(self.scene, flags=pr.RenderFlags.SEG, seg_node_map=seg_map)
-            rgb[i], seg[i], dep[i] = color, labels[..., 0], d
+            labels = labels[..., 0]
+            if glass:
+                over, _ = self.gl.render(self.scene, flags=pr.RenderFlags.SEG, seg_node_map=glass_map)
+                labels = np.where((over[..., 0] == L.SHAPE) & ~_is_object(labels), L.SHAPE, labels)
+            rgb[i], seg[i], dep[i] = color, labels, d
         return (rgb, seg, dep) if depth else (rgb, seg)
 
 
@@ -200,7 +218,12 @@ class FrameRenderer:
         """Depth (V, H, W) of the current frame with every object of label ``exclude``
         left out: what lies in front of that object's particles, for occlusion tests."""
         pr = self.pyrender
-        keep = {node: np.zeros(3, np.uint8) for node, label in self.labels.items() if label != exclude}
+        glass = {node for node, _ in self.shape_nodes} if self.shape_opacity < 1.0 else set()
+        keep = {
+            node: np.zeros(3, np.uint8)
+            for node, label in self.labels.items()
+            if label != exclude and node not in glass  # glass hides nothing
+        }
         out = np.zeros((len(self.world_to_camera), self.height, self.width), np.float32)
         for i in range(len(out)):
             self._aim(i)
@@ -212,6 +235,11 @@ class FrameRenderer:
         cam = self.cam_node.camera
         cam.fx, cam.fy, cam.cx, cam.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         self.scene.set_pose(self.cam_node, np.linalg.inv(self.world_to_camera[i]))
+
+
+def _is_object(labels: np.ndarray) -> np.ndarray:
+    """Pixels labelled fluid, granular or a cube (not background, the table or a shape)."""
+    return (labels != L.BACKGROUND) & (labels != L.SHAPE)
 
 
 def _light_pose(direction: tuple[float, float, float]) -> np.ndarray:

@@ -31,7 +31,8 @@ def make_renderer(p: Params, scene: str):
     from intphys.render.renderer import FrameRenderer
 
     w2c, K, size = scene_cameras(p, scene)
-    return FrameRenderer(size, size, w2c, K, p.render.appearance, p.scenes.get(scene).table_size_xy)
+    look = p.render.appearance
+    return FrameRenderer(size, size, w2c, K, look, p.scenes.get(scene).table_size_xy, look.shape_opacity[scene])
 
 
 def render_trajectory(p: Params, scene: str, traj: dict, renderer) -> dict[str, np.ndarray]:

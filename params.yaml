@@ -198,7 +198,7 @@ points:
   workers: 2
   threads_per_worker: 1
   occupancy_threshold:              # 1 - exp(-sigma delta) of a kept cell (paper: 0.99); GranularPush lower:
-    FluidPour: {tiny: 0.3, default: 0.5, paper: 0.99}       #   the field's occupancy fades towards the
+    FluidPour: {tiny: 0.3, default: 0.3, paper: 0.99}       #   the field's occupancy fades towards the
     FluidCubeShake: {tiny: 0.3, default: 0.5, paper: 0.99}  #   pile's top (README, chosen of 0.3, 0.4, 0.5)
     GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}
   cube_threshold: {tiny: 0.3, default: 0.4, paper: 0.99}  # cube cells' bar instead (scenes with cubes; README)

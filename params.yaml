@@ -197,10 +197,10 @@ perception:
 points:
   workers: 2
   threads_per_worker: 1
-  occupancy_threshold:              # 1 - exp(-sigma delta) of a kept cell (paper: 0.99); GranularPush lower:
-    FluidPour: {tiny: 0.3, default: 0.3, paper: 0.99}       #   the field's occupancy fades towards the
-    FluidCubeShake: {tiny: 0.3, default: 0.5, paper: 0.99}  #   pile's top (README, chosen of 0.3, 0.4, 0.5)
-    GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}
+  occupancy_threshold:              # 1 - exp(-sigma delta) of a kept cell (paper: 0.99); lower where the
+    FluidPour: {tiny: 0.3, default: 0.3, paper: 0.99}       #   field fades: FluidPour's pool behind glass (of
+    FluidCubeShake: {tiny: 0.3, default: 0.5, paper: 0.99}  #   0.3, 0.5 on the training split), GranularPush's
+    GranularPush: {tiny: 0.3, default: 0.3, paper: 0.99}    #   pile top (of 0.3, 0.4, 0.5); README
   cube_threshold: {tiny: 0.3, default: 0.4, paper: 0.99}  # cube cells' bar instead (scenes with cubes; README)
   coarse_factor: 2                  # blocks of 2^3 cells queried first; 1: no coarse pass
   coarse_occupancy: 0.5             # blocks denser than this or a keep bar, if lower (and their
@@ -253,13 +253,13 @@ dynamics:
     GranularPush: {tiny: 0.0, default: 0.0, paper: 0.0}
   shape_spacing: {tiny: 0.1, default: 0.1, paper: 0.0}   # shapes' points in the graph, one per cell (0: all; README)
   frame_average:                    # rollout steps averaged over this many turns about the vertical axis (1: none;
-    FluidPour: {tiny: 1, default: 1, paper: 1}               #   rollouts only, training unchanged; chosen per
-    FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   scene of 1, 4, 8 by the validation rollouts, README)
-    GranularPush: {tiny: 4, default: 4, paper: 1}
-  rollout_dtype:                    # precision of the rollouts' products (bfloat16: 4-turn steps 1.6-2.9x faster
-    FluidPour: {tiny: float32, default: float32, paper: float32}          #   where the CPU has AMX, the same Chamfer
-    FluidCubeShake: {tiny: bfloat16, default: bfloat16, paper: float32}   #   to 3 digits; float32 where a step is
-    GranularPush: {tiny: bfloat16, default: bfloat16, paper: float32}     #   one turn, README); training float32
+    FluidPour: {tiny: 1, default: 1, paper: 1}               #   rollouts only, training unchanged; GranularPush's
+    FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   by its validation rollouts of 1, 2, 4; FluidCube-
+    GranularPush: {tiny: 4, default: 2, paper: 1}            #   Shake's kept at 4 against its validation: README)
+  rollout_dtype:                    # precision of the rollouts' products (bfloat16: steps 1.1-3x faster where
+    FluidPour: {tiny: float32, default: float32, paper: float32}          #   the CPU has AMX, the same Chamfer to
+    FluidCubeShake: {tiny: bfloat16, default: bfloat16, paper: float32}   #   3 digits, README); training float32
+    GranularPush: {tiny: bfloat16, default: bfloat16, paper: float32}
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)

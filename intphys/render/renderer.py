@@ -121,6 +121,8 @@ class FrameRenderer:
             node = scene.add(pr.Mesh.from_trimesh(trimesh.util.concatenate(parts), material=shape_mat))
             self.labels[node] = L.SHAPE
             self.shape_nodes.append((node, shape))
+        # glass shapes hide nothing: the segmentation and depth_of_others look through them
+        self.glass_nodes = {node for node, _ in self.shape_nodes} if self.shape_opacity < 1.0 else set()
 
         # cubes: one box each, posed by a rigid fit of its lattice
         self.cube_nodes = []
@@ -197,11 +199,10 @@ class FrameRenderer:
         rgb = np.zeros((v, self.height, self.width, 3), np.uint8)
         seg = np.zeros((v, self.height, self.width), np.uint8)
         dep = np.zeros((v, self.height, self.width), np.float32)
-        glass = self.shape_opacity < 1.0
+        glass = self.glass_nodes
         if glass:  # objects first, glass shapes alone after: an object seen through glass is the object
-            shapes = {node for node, _ in self.shape_nodes}
-            seg_map = {node: c for node, c in seg_map.items() if node not in shapes}
-            glass_map = {node: np.full(3, L.SHAPE, np.uint8) for node in shapes}
+            seg_map = {node: c for node, c in seg_map.items() if node not in glass}
+            glass_map = {node: np.full(3, L.SHAPE, np.uint8) for node in glass}
         for i in range(v):
             self._aim(i)
             color, d = self.gl.render(self.scene, flags=pr.RenderFlags.NONE)
@@ -218,11 +219,10 @@ class FrameRenderer:
         """Depth (V, H, W) of the current frame with every object of label ``exclude``
         left out: what lies in front of that object's particles, for occlusion tests."""
         pr = self.pyrender
-        glass = {node for node, _ in self.shape_nodes} if self.shape_opacity < 1.0 else set()
         keep = {
             node: np.zeros(3, np.uint8)
             for node, label in self.labels.items()
-            if label != exclude and node not in glass  # glass hides nothing
+            if label != exclude and node not in self.glass_nodes
         }
         out = np.zeros((len(self.world_to_camera), self.height, self.width), np.float32)
         for i in range(len(out)):

@@ -93,9 +93,10 @@ stages:
       plots:
         - plots/perception/${item}/reconstruction.png:
             cache: false
-        - dvclive/perception/${item}/plots/metrics:
+        - dvclive/perception/${item}/plots/metrics:  # persisted with the checkpoint: a resumed run appends
             x: step
             cache: false
+            persist: true
 
   extract_points:
     foreach: ${scene_names}

@@ -339,6 +339,35 @@ def test_bfloat16_compute_follows_the_float32_model_and_returns_float32():
     assert build_model(fp32, p.perception, "FluidCubeShake").compute_dtype == torch.float32
 
 
+@pytest.mark.parametrize("compute_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("combine_block", [1, 3])
+def test_a_query_without_autograd_equals_the_autograd_one_bit_for_bit(monkeypatch, compute_dtype, combine_block):
+    """Without autograd the encoder's sum and the blocks work in place and the points go
+    through the MLP in cache-sized slices: the same values, which extraction's results
+    (and the committed points) rely on."""
+    p = load_params(REPO / "params.yaml")
+    w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], 6, 16))
+    views = [0, 1, 3, 4]
+    torch.manual_seed(0)
+    model = PixelNeRF(32, 3, combine_block, 2, 1.0, carve_above=0.02, compute_dtype=compute_dtype).eval()
+    for blk in model.blocks:  # blocks start as the identity: make them count
+        torch.nn.init.normal_(blk.fc1.weight, std=0.05)
+    images = torch.rand(1, 4, 3, 16, 16)
+    masks = torch.from_numpy(np.random.default_rng(0).choice([0, 1, 3], (1, 4, 16, 16)))
+    pts = torch.rand(1, 1000, 3) * 0.4 - 0.2 + torch.tensor([0.0, 0.0, 0.2])
+    with torch.enable_grad():
+        feats = model.encode(images, masks)
+        ref = [t.detach() for t in model.query(feats, w2c[views], K[views], (16, 16), pts)]
+    monkeypatch.setattr("intphys.perception.model.QUERY_ELEMENTS", 4 * 32 * 96)  # slices of 96 points: 11 of them
+    with torch.no_grad():
+        fast_feats = model.encode(images, masks)
+        out = model.query(fast_feats, w2c[views], K[views], (16, 16), pts)
+    assert torch.equal(fast_feats, feats.detach())
+    for a, b in zip(ref, out, strict=True):
+        assert torch.equal(a, b)
+    assert ref[1].std() > 0  # a density that varies: the comparison is not of constants
+
+
 def test_compute_dtype_enters_the_training_config_only_when_not_float32(synthetic, tmp_path):
     path, p = synthetic
     make_trainer(path, p, tmp_path / "d.pt", steps=3).run()

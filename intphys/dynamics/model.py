@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from intphys.dynamics.graph import CLASSES, EDGE_TYPES, SHAPE_CLASS, Graph
+from intphys.perception.model import relu_
 
 
 class Normaliser(nn.Module):
@@ -93,18 +94,6 @@ def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> to
     if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _FUSED_LINEAR is not None:
         return _FUSED_LINEAR(x, weight, bias, "relu", [None], "")
     return relu_(torch.addmm(bias, x, weight.T))
-
-
-def relu_(x: torch.Tensor) -> torch.Tensor:
-    """ReLU in place; a bfloat16 tensor's as a clamp of its bits read as int16, which
-    is the same map (a bfloat16 with the sign bit set is a negative int16, and +0 is 0)
-    and 7x faster here than torch's bfloat16 ReLU, which widens every element to float32
-    and back. A NaN with the sign bit set (x86's default NaN) becomes 0 there, as it
-    would through torch's ReLU on some backends; the float32 positions stay NaN."""
-    if x.dtype == torch.bfloat16:
-        x.view(torch.int16).clamp_min_(0)
-        return x
-    return x.relu_()
 
 
 def linear_relu_naive(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

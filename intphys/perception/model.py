@@ -18,6 +18,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+QUERY_ELEMENTS = 1 << 21
+"""Activations (views x points x width) of one slice of a query without autograd: 4 MB
+in bfloat16, about what a core's L2 cache holds. Each pass over a 6-view, 512-wide
+paper-size query's activations otherwise runs at memory speed (the ReLUs and residual
+adds took half its time); the slices give the same values, bit for bit."""
+
 N_LABELS = 8
 """Label classes of the field: 0 background, 1 fluid, 2 granular, 3 shapes, 4 + k cube k."""
 
@@ -129,6 +135,18 @@ def sample_features_naive(feats: torch.Tensor, uv: torch.Tensor, width: int, hei
     return out.reshape(b, v, c, -1).permute(0, 1, 3, 2)
 
 
+def relu_(x: torch.Tensor) -> torch.Tensor:
+    """ReLU in place; a bfloat16 tensor's as a clamp of its bits read as int16, which
+    is the same map (a bfloat16 with the sign bit set is a negative int16, and +0 is 0)
+    and 7x faster here than torch's bfloat16 ReLU, which widens every element to float32
+    and back. A NaN with the sign bit set (x86's default NaN) becomes 0 there, as it
+    would through torch's ReLU on some backends; the float32 positions stay NaN."""
+    if x.dtype == torch.bfloat16:
+        x.view(torch.int16).clamp_min_(0)
+        return x
+    return x.relu_()
+
+
 class ResnetBlock(nn.Module):
     def __init__(self, width: int) -> None:
         super().__init__()
@@ -138,6 +156,11 @@ class ResnetBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.fc1(F.relu(self.fc0(F.relu(x))))
+
+    def forward_(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward`` with ``x`` overwritten by the result (no autograd): the same
+        values, bit for bit, without two of its passes over the activations."""
+        return x.add_(self.fc1(relu_(self.fc0(relu_(x.clone())))))
 
 
 def compute_autocast(device_type: str, dtype: torch.dtype) -> torch.autocast:
@@ -185,7 +208,9 @@ class PixelNeRF(nn.Module):
         with self.autocast():
             f = F.interpolate(self.lin_z(self.encoder(x)), size=(h, w), mode="bilinear", align_corners=False)
             onehot = F.one_hot(label_to_class(masks.flatten(0, 1)), N_LABELS).permute(0, 3, 1, 2).to(x)
-            f = f.to(self.compute_dtype) + self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
+            pixel = self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
+            # in place without autograd: the map is (V, width * combine_block, H, W), 75 MB at the paper's size
+            f = f.to(self.compute_dtype) + pixel if torch.is_grad_enabled() else f.to(self.compute_dtype).add_(pixel)
         if self.carve_above is not None:
             # the masks' foreground, dilated by a pixel, rides along as a last channel (0 or 1: exact in bfloat16)
             fg = F.max_pool2d((masks.flatten(0, 1) > 0).to(x)[:, None], 3, stride=1, padding=1)
@@ -211,23 +236,36 @@ class PixelNeRF(nn.Module):
         width, height = image_size
         uv, _ = project_points(points, world_to_camera, K)
         z = sample_features(feats, uv, width, height)  # (B, V, P, combine_block * W)
-        with self.autocast():
-            h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))[:, None]  # (B, 1, P, W)
-            for i, block in enumerate(self.blocks):
-                if i == self.combine_block:
-                    h = h.mean(1)  # pool the views
-                if i < self.combine_block:
-                    h = h + z[..., i * self.width : (i + 1) * self.width]
-                h = block(h)
-            if self.combine_block == len(self.blocks):
-                h = h.mean(1)  # pool the views
-            out = self.head(F.relu(h)).float()
+        if torch.is_grad_enabled():
+            out = self._mlp(points, z)
+        else:  # the same rows, fewer at a time: a slice's activations stay in the core's cache
+            rows = max(64, QUERY_ELEMENTS // (z.shape[1] * self.width))
+            out = torch.cat([self._mlp(points[:, s : s + rows], z[:, :, s : s + rows])
+                             for s in range(0, points.shape[1], rows)], 1)  # fmt: skip
         sigma = F.softplus(out[..., 3] - 1.0)
         if self.carve_above is not None:
             # visual hull: above the table, a point on the background of any input view is empty
             hull = z[..., -1].amin(1).clamp(0.0, 1.0)
             sigma = sigma * torch.where(points[..., 2] > self.carve_above, hull, torch.ones_like(hull))
         return torch.sigmoid(out[..., :3]), sigma, out[..., 4:]
+
+    def _mlp(self, points: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The fully connected ResNet: points (B, P, 3) and their sampled features z (B,
+        V, P, C) -> the head's outputs (B, P, 4 + N_LABELS), float32. Without autograd
+        the blocks work in place (``ResnetBlock.forward_``: the same values)."""
+        grad = torch.is_grad_enabled()
+        with self.autocast():
+            h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))[:, None]  # (B, 1, P, W)
+            for i, block in enumerate(self.blocks):
+                if i == self.combine_block:
+                    h = h.mean(1)  # pool the views
+                if i < self.combine_block:
+                    zi = z[..., i * self.width : (i + 1) * self.width]
+                    h = h + zi if grad or i == 0 else h.add_(zi)  # block 0's h is broadcast over the views
+                h = block(h) if grad else block.forward_(h)
+            if self.combine_block == len(self.blocks):
+                h = h.mean(1)  # pool the views
+            return self.head(F.relu(h) if grad else relu_(h)).float()
 
 
 CARVE_ABOVE = 0.02

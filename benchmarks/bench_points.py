@@ -7,7 +7,11 @@ query, threshold, labels, farthest point sampling) on real frames of the render 
   views on a 40^3 grid (70^3 for GranularPush), untrained (its weights change which cells
   are occupied, not the cost of a query), against a dense query of the whole grid; in
   float32 and with ``compute_dtype`` bfloat16 (the same weights), each timed twice,
-  interleaved, the better kept.
+  interleaved, the better kept. An untrained field marks no block dense, so its frames
+  query no fine cell; a trained one would. So the fine query is also timed on as many
+  cells of the frame's visual hull as the trained default field queries of its own grid
+  (its share of the grid, on the 40^3 one; 11% on FluidCubeShake), and added: the
+  estimate of a trained paper-size frame.
 
     python benchmarks/bench_points.py [--scene FluidCubeShake] [--frames 10] [--threads 2]
 """
@@ -31,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from intphys.config import load_params  # noqa: E402
 from intphys.perception.data import split_trajectories  # noqa: E402
 from intphys.perception.model import PixelNeRF  # noqa: E402
-from intphys.points.extract import extract_frame, query_field  # noqa: E402
+from intphys.points.extract import extract_frame, in_visual_hull, query_field  # noqa: E402
 from intphys.points.run import extract_settings, load_perception  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
 
@@ -106,6 +110,17 @@ def main() -> None:
     t_low, _ = time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])
     t_paper = min(t_paper, time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # both twice,
     t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
+    # fine cells as many as a trained field would query: the default field's share of its grid
+    share = report["default"]["queried_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report else 0.11
+    hull = np.argwhere(in_visual_hull(st_paper.grid.centres(), w2c, K, masks[frames[0], views]))
+    fine = st_paper.grid.centres(hull[np.linspace(0, len(hull) - 1, min(len(hull), round(share * n**3))).astype(int)])
+    t_fine = {}
+    with torch.no_grad():
+        for m, name in ((big, "float32"), (low, "bfloat16"), (big, "float32"), (low, "bfloat16")):
+            feats = m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
+            t0 = time.perf_counter()
+            query_field(m, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], fine, st.chunk)
+            t_fine[name] = min(t_fine.get(name, np.inf), time.perf_counter() - t0)
     pts = st_paper.grid.centres()
     dense = []
     with torch.no_grad():
@@ -121,6 +136,11 @@ def main() -> None:
         "s_per_frame_hull_and_coarse": round(t_paper, 4),
         "s_per_frame_hull_and_coarse_bfloat16": round(t_low, 4),
         "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_p])),
+        "fine_cells_of_a_trained_field": len(fine),
+        "s_fine_query": round(t_fine["float32"], 4),
+        "s_fine_query_bfloat16": round(t_fine["bfloat16"], 4),
+        "s_per_frame_trained_estimate": round(t_paper + t_fine["float32"], 4),
+        "s_per_frame_trained_estimate_bfloat16": round(t_low + t_fine["bfloat16"], 4),
         "s_dense_query_of_the_grid": round(t_dense, 3),
         "s_dense_query_of_the_grid_bfloat16": round(t_dense_low, 3),
     }

@@ -112,24 +112,23 @@ def main() -> None:
     t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
     # fine cells as many as a trained field would query: the default field's share of its grid
     share = report["default"]["queried_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report else 0.11
-    hull = np.argwhere(in_visual_hull(st_paper.grid.centres(), w2c, K, masks[frames[0], views]))
-    fine = st_paper.grid.centres(hull[np.linspace(0, len(hull) - 1, min(len(hull), round(share * n**3))).astype(int)])
-    t_fine = {}
-    with torch.no_grad():
-        for m, name in ((big, "float32"), (low, "bfloat16"), (big, "float32"), (low, "bfloat16")):
-            feats = m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
-            t0 = time.perf_counter()
-            query_field(m, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], fine, st.chunk)
-            t_fine[name] = min(t_fine.get(name, np.inf), time.perf_counter() - t0)
     pts = st_paper.grid.centres()
-    dense = []
-    with torch.no_grad():
-        for m in (big, low):
-            feats = m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
-            t0 = time.perf_counter()
-            query_field(m, feats, torch.from_numpy(w2c), torch.from_numpy(K), rgb.shape[3:1:-1], pts, st.chunk)
-            dense.append(time.perf_counter() - t0)
-    t_dense, t_dense_low = dense
+    hull = np.argwhere(in_visual_hull(pts, w2c, K, masks[frames[0], views]))
+    fine = st_paper.grid.centres(hull[np.linspace(0, len(hull) - 1, min(len(hull), round(share * n**3))).astype(int)])
+    cams = torch.from_numpy(w2c), torch.from_numpy(K)
+    with torch.no_grad():  # frame 0's features, once per precision: the fine and the dense queries share them
+        feats = {m: m.encode_frame(rgb[frames[0], views], masks[frames[0], views]) for m in (big, low)}
+
+    def query_s(m: PixelNeRF, cells: np.ndarray) -> float:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            query_field(m, feats[m], *cams, rgb.shape[3:1:-1], cells, st.chunk)
+        return time.perf_counter() - t0
+
+    t_fine = {"float32": np.inf, "bfloat16": np.inf}
+    for m, name in ((big, "float32"), (low, "bfloat16")) * 2:  # interleaved, the better kept
+        t_fine[name] = min(t_fine[name], query_s(m, fine))
+    t_dense, t_dense_low = query_s(big, pts), query_s(low, pts)
     report["paper"] = {
         "grid": [n, n, n],
         "model": {"width": 512, "blocks": 5, "combine_block": 3, "views": len(views)},

@@ -210,7 +210,8 @@ class PixelNeRF(nn.Module):
             onehot = F.one_hot(label_to_class(masks.flatten(0, 1)), N_LABELS).permute(0, 3, 1, 2).to(x)
             pixel = self.lin_pixel(torch.cat([x * 2.0 - 1.0, onehot], 1))
             # in place without autograd: the map is (V, width * combine_block, H, W), 75 MB at the paper's size
-            f = f.to(self.compute_dtype) + pixel if torch.is_grad_enabled() else f.to(self.compute_dtype).add_(pixel)
+            f = f.to(self.compute_dtype)
+            f = f + pixel if torch.is_grad_enabled() else f.add_(pixel)
         if self.carve_above is not None:
             # the masks' foreground, dilated by a pixel, rides along as a last channel (0 or 1: exact in bfloat16)
             fg = F.max_pool2d((masks.flatten(0, 1) > 0).to(x)[:, None], 3, stride=1, padding=1)

@@ -11,7 +11,9 @@ query, threshold, labels, farthest point sampling) on real frames of the render 
   query no fine cell; a trained one would. So the fine query is also timed on as many
   cells of the frame's visual hull as the trained default field queries of its own grid
   (its share of the grid, on the 40^3 one; 11% on FluidCubeShake), and added: the
-  estimate of a trained paper-size frame.
+  estimate of a trained paper-size frame. Beside it, the floor of any exact extraction:
+  the encoding alone plus a query of only the cells a trained field would keep (the
+  default field's occupied share of its grid), with no hull, coarse pass or sampling.
 
     python benchmarks/bench_points.py [--scene FluidCubeShake] [--frames 10] [--threads 2]
 """
@@ -92,6 +94,7 @@ def main() -> None:
             "s_per_frame_hull_only": round(t_hull, 4),
             "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_c])),
             "queried_per_frame_hull_only": float(np.mean([r[2]["queried"] for r in res_h])),
+            "occupied_per_frame": float(np.mean([r[2]["occupied"] for r in res_c])),
             "points_per_frame": float(np.mean([len(r[0]) for r in res_c])),
             "occupied_cells_lost_by_coarse_pass": round(float(np.mean(lost)), 4),
         }
@@ -112,9 +115,16 @@ def main() -> None:
     t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
     # fine cells as many as a trained field would query: the default field's share of its grid
     share = report["default"]["queried_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report else 0.11
+    # and the cells it would keep (its occupied share): what any exact extraction must query at the least
+    kept_share = report["default"]["occupied_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report \
+        else 0.05  # fmt: skip
     pts = st_paper.grid.centres()
     hull = np.argwhere(in_visual_hull(pts, w2c, K, masks[frames[0], views]))
-    fine = st_paper.grid.centres(hull[np.linspace(0, len(hull) - 1, min(len(hull), round(share * n**3))).astype(int)])
+
+    def hull_cells(count: int) -> np.ndarray:  # spread over the hull, whose cells a trained field would query
+        return st_paper.grid.centres(hull[np.linspace(0, len(hull) - 1, min(len(hull), count)).astype(int)])
+
+    fine, kept = hull_cells(round(share * n**3)), hull_cells(round(kept_share * n**3))
     cams = torch.from_numpy(w2c), torch.from_numpy(K)
     with torch.no_grad():  # frame 0's features, once per precision: the fine and the dense queries share them
         feats = {m: m.encode_frame(rgb[frames[0], views], masks[frames[0], views]) for m in (big, low)}
@@ -125,9 +135,17 @@ def main() -> None:
             query_field(m, feats[m], *cams, rgb.shape[3:1:-1], cells, st.chunk)
         return time.perf_counter() - t0
 
-    t_fine = {"float32": np.inf, "bfloat16": np.inf}
+    def encode_s(m: PixelNeRF) -> float:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
+        return time.perf_counter() - t0
+
+    t_fine, t_kept, t_enc = ({"float32": np.inf, "bfloat16": np.inf} for _ in range(3))
     for m, name in ((big, "float32"), (low, "bfloat16")) * 2:  # interleaved, the better kept
         t_fine[name] = min(t_fine[name], query_s(m, fine))
+        t_kept[name] = min(t_kept[name], query_s(m, kept))
+        t_enc[name] = min(t_enc[name], encode_s(m))
     t_dense, t_dense_low = query_s(big, pts), query_s(low, pts)
     report["paper"] = {
         "grid": [n, n, n],
@@ -140,6 +158,14 @@ def main() -> None:
         "s_fine_query_bfloat16": round(t_fine["bfloat16"], 4),
         "s_per_frame_trained_estimate": round(t_paper + t_fine["float32"], 4),
         "s_per_frame_trained_estimate_bfloat16": round(t_low + t_fine["bfloat16"], 4),
+        # the floor of any exact extraction: the frame encoded and every kept cell queried, nothing else
+        "occupied_cells_of_a_trained_field": len(kept),
+        "s_encode": round(t_enc["float32"], 4),
+        "s_encode_bfloat16": round(t_enc["bfloat16"], 4),
+        "s_query_of_the_occupied_cells": round(t_kept["float32"], 4),
+        "s_query_of_the_occupied_cells_bfloat16": round(t_kept["bfloat16"], 4),
+        "s_per_frame_floor": round(t_enc["float32"] + t_kept["float32"], 4),
+        "s_per_frame_floor_bfloat16": round(t_enc["bfloat16"] + t_kept["bfloat16"], 4),
         "s_dense_query_of_the_grid": round(t_dense, 3),
         "s_dense_query_of_the_grid_bfloat16": round(t_dense_low, 3),
     }

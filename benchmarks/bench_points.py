@@ -114,10 +114,9 @@ def main() -> None:
     t_paper = min(t_paper, time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # both twice,
     t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
     # fine cells as many as a trained field would query: the default field's share of its grid
-    share = report["default"]["queried_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report else 0.11
     # and the cells it would keep (its occupied share): what any exact extraction must query at the least
-    kept_share = report["default"]["occupied_per_frame"] / float(np.prod(st.grid.shape)) if "default" in report \
-        else 0.05  # fmt: skip
+    d, cells = report.get("default"), float(np.prod(st.grid.shape))
+    share, kept_share = (d["queried_per_frame"] / cells, d["occupied_per_frame"] / cells) if d else (0.11, 0.05)
     pts = st_paper.grid.centres()
     hull = np.argwhere(in_visual_hull(pts, w2c, K, masks[frames[0], views]))
 
@@ -126,8 +125,13 @@ def main() -> None:
 
     fine, kept = hull_cells(round(share * n**3)), hull_cells(round(kept_share * n**3))
     cams = torch.from_numpy(w2c), torch.from_numpy(K)
-    with torch.no_grad():  # frame 0's features, once per precision: the fine and the dense queries share them
-        feats = {m: m.encode_frame(rgb[frames[0], views], masks[frames[0], views]) for m in (big, low)}
+    feats = {}  # frame 0's features per model, from its timed encoding: the queries below share them
+
+    def encode_s(m: PixelNeRF) -> float:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            feats[m] = m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
+        return time.perf_counter() - t0
 
     def query_s(m: PixelNeRF, cells: np.ndarray) -> float:
         t0 = time.perf_counter()
@@ -135,17 +139,11 @@ def main() -> None:
             query_field(m, feats[m], *cams, rgb.shape[3:1:-1], cells, st.chunk)
         return time.perf_counter() - t0
 
-    def encode_s(m: PixelNeRF) -> float:
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            m.encode_frame(rgb[frames[0], views], masks[frames[0], views])
-        return time.perf_counter() - t0
-
     t_fine, t_kept, t_enc = ({"float32": np.inf, "bfloat16": np.inf} for _ in range(3))
     for m, name in ((big, "float32"), (low, "bfloat16")) * 2:  # interleaved, the better kept
+        t_enc[name] = min(t_enc[name], encode_s(m))
         t_fine[name] = min(t_fine[name], query_s(m, fine))
         t_kept[name] = min(t_kept[name], query_s(m, kept))
-        t_enc[name] = min(t_enc[name], encode_s(m))
     t_dense, t_dense_low = query_s(big, pts), query_s(low, pts)
     report["paper"] = {
         "grid": [n, n, n],

@@ -48,9 +48,9 @@ def main() -> None:
             src = FrameSource(root, splits[split])
             targets = [v for v in range(src.views) if v not in pp.input_views]
             refs = eval_refs(src, pp.sizes[p.scale].eval_frames_per_trajectory)
-            views = [(v, src.get(ref)[0][v]) for ref in refs for v in targets]
-            truth = [img for _, img in views]
-            mean_mse = np.mean([mse_255(mean[v], img) for v, img in views])
+            rgbs = [src.get(ref)[0] for ref in refs]  # each frame read once, all its views
+            truth = [rgb[v] for rgb in rgbs for v in targets]
+            mean_mse = np.mean([mse_255(mean[v], rgb[v]) for rgb in rgbs for v in targets])
             cells = []
             for s in args.sigmas:
                 b = [blurred(img, s) for img in truth]

@@ -348,6 +348,10 @@ class AppearanceParams:
     shape_opacity: dict[SceneName, float]
     """Alpha of the shapes' colour per scene, in (0, 1]: below 1 they are glass, drawn
     over what lies behind them, so water inside a cup is seen (as in FleX's renders)."""
+    supersampling: dict[SceneName, int]
+    """Per scene, an odd s: each colour pixel is the mean of s x s samples (anti-aliasing;
+    FleX's renderer, the paper's, draws with 8x multisampling); the segmentation and
+    depth keep the sample at each pixel's centre. 1: one sample per pixel, at its centre."""
 
     def _validate(self, key: str) -> None:
         named = ("background_rgb", "table_rgb", "fluid_rgb", "granular_rgb", "shape_rgb")
@@ -367,6 +371,10 @@ class AppearanceParams:
         for scene, alpha in self.shape_opacity.items():
             if not 0 < alpha <= 1:
                 raise ConfigError(f"{key}.shape_opacity.{scene}: expected a number in (0, 1], got {alpha}")
+        _require(self.supersampling, SCENES, f"{key}.supersampling")
+        for scene, s in self.supersampling.items():
+            if s not in (1, 3, 5, 7):
+                raise ConfigError(f"{key}.supersampling.{scene}: expected an odd integer in [1, 7], got {s}")
 
 
 @dataclass(frozen=True)

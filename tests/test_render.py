@@ -186,6 +186,41 @@ def test_water_in_a_glass_cup_is_seen_and_hidden_by_an_opaque_one(tiny_repo):
     assert _fluid_pixels_at_start(opaque, traj) == (0, 0)
 
 
+# --- anti-aliasing -------------------------------------------------------------------------
+def test_supersampled_colour_is_the_block_mean_and_labels_the_centre_sample(tiny_repo):
+    """s = 3: each colour pixel is the mean of its 3 x 3 block of a one-sample render at 3x
+    the resolution (the reference: the same cameras, intrinsics scaled by 3); the labels
+    and the depth are the one-sample render's at the same size, up to rare ties on an edge."""
+    from intphys.render.renderer import FrameRenderer
+    from intphys.render.run import scene_cameras, set_rasteriser_threads
+
+    p = load_params(tiny_repo / "params.yaml")
+    assert p.render.appearance.supersampling["FluidPour"] == 3
+    set_rasteriser_threads(1)
+    sim = open_sim(tiny_repo / "data" / "sim" / "FluidPour.zarr", "FluidPour")
+    traj = read_trajectory(sim, trajectory_ids(sim)[0])
+    w2c, K, size = scene_cameras(p, "FluidPour")
+    look, table = p.render.appearance, p.scenes.get("FluidPour").table_size_xy
+    K3 = K.copy()
+    K3[:, :2] *= 3
+    out = {}
+    for name, (side, k, s) in {"ss": (size, K, 3), "one": (size, K, 1), "big": (3 * size, K3, 1)}.items():
+        r = FrameRenderer(side, side, w2c, k, look, table, look.shape_opacity["FluidPour"], s)
+        try:
+            r.begin(traj)
+            out[name] = r.render(len(traj["particles/position"]) // 2, depth=True)
+        finally:
+            r.close()
+    (rgb, seg, dep), (_, seg1, dep1), (big, _, _) = out["ss"], out["one"], out["big"]
+    block = big.reshape(len(big), size, 3, size, 3, 3).astype(np.float64).mean((2, 4))
+    np.testing.assert_array_equal(rgb, np.round(block).astype(np.uint8))
+    assert np.abs(rgb.astype(int) - out["one"][0]).max() > 0  # it does anti-alias
+    assert (seg == seg1).mean() >= 0.999 and (L.FLUID == seg).any()
+    assert (np.isclose(dep, dep1, rtol=1e-4) | (seg != seg1)).mean() >= 0.999
+    with pytest.raises(ValueError, match="supersampling: expected an odd integer"):
+        FrameRenderer(size, size, w2c, K, look, table, 1.0, 2)
+
+
 # --- repeatability and interruption ----------------------------------------------------
 def test_same_inputs_same_bytes_for_any_worker_count(tiny_repo, renders, tmp_path):
     text = (tiny_repo / "params.yaml").read_text()
@@ -265,6 +300,11 @@ def test_sim_store_of_another_scale_is_refused(tiny_repo, tmp_path):
         ("fluid: {hue: [95, 125]", "fluid: {hue: [95, 190]", "render.colour_prior.fluid.hue"),
         ("fov_y_deg: 45.0}\n    FluidCubeShake", "fov_y_deg: 180.0}\n    FluidCubeShake", "FluidPour.fov_y_deg"),
         ("      - {hue: [24, 38], saturation: [80, 255], value: [40, 255]}\n", "", "render.appearance.cube_rgb"),
+        (
+            "supersampling: {FluidPour: 3,",
+            "supersampling: {FluidPour: 2,",
+            "render.appearance.supersampling.FluidPour: expected an odd integer in [1, 7], got 2",
+        ),
     ],
 )
 def test_bad_render_params_name_the_key(tmp_path, old, new, key):

@@ -5,7 +5,10 @@ every view of a frame twice: shaded colour for ``rgb`` and flat labels for the t
 ``segmentation``. Shapes may be glass (``shape_opacity`` < 1): blended over what lies
 behind them, as FleX draws its cups, so the water inside a cup is seen. The shapes and
 the table are built once per trajectory and only moved per frame; the water surface and
-the granular instances are rebuilt per frame.
+the granular instances are rebuilt per frame. With ``supersampling`` s > 1 (odd) the
+context draws at s times the resolution: a colour pixel is the mean of its s x s block
+(anti-aliasing, as FleX's 8x multisampling), while the segmentation and the depth keep
+the block's centre sample, which lies at the pixel's centre, where a ray samples it.
 """
 
 from __future__ import annotations
@@ -69,13 +72,21 @@ class FrameRenderer:
         look: AppearanceParams,
         table_size_xy: tuple[float, float],
         shape_opacity: float = 1.0,
+        supersampling: int = 1,
     ) -> None:
+        if supersampling < 1 or supersampling % 2 == 0:
+            raise ValueError(f"supersampling: expected an odd integer >= 1, got {supersampling}")
         self.pyrender = _pyrender()
         self.width, self.height, self.look = width, height, look
         self.shape_opacity = float(shape_opacity)
         self.world_to_camera, self.K = np.asarray(world_to_camera), np.asarray(intrinsics)
+        self.ss = s = int(supersampling)
+        # the drawn image's intrinsics: pixel coordinates scale by s, so an output pixel's
+        # centre c + 0.5 is the centre sample's, s * c + s // 2 + 0.5
+        self.K_drawn = self.K.copy()
+        self.K_drawn[:, :2, :] *= s
         self.table_size_xy = table_size_xy
-        self.gl = self.pyrender.OffscreenRenderer(width, height)
+        self.gl = self.pyrender.OffscreenRenderer(width * s, height * s)
         # GL starts with multisampling on, and pyrender only turns it off for a SEG pass.
         from OpenGL import GL
 
@@ -211,9 +222,21 @@ class FrameRenderer:
             if glass:
                 over, _ = self.gl.render(self.scene, flags=pr.RenderFlags.SEG, seg_node_map=glass_map)
                 labels = np.where((over[..., 0] == L.SHAPE) & ~_is_object(labels), L.SHAPE, labels)
-            rgb[i], seg[i], dep[i] = color, labels, d
+            rgb[i], seg[i], dep[i] = self._resolve(color), self._centres(labels), self._centres(d)
         return (rgb, seg, dep) if depth else (rgb, seg)
 
+    def _resolve(self, color: np.ndarray) -> np.ndarray:
+        """(H s, W s, 3) drawn colour -> (H, W, 3): each s x s block's mean, rounded."""
+        s = self.ss
+        if s == 1:
+            return color
+        blocks = color.reshape(self.height, s, self.width, s, 3).astype(np.uint32).sum((1, 3))
+        return ((blocks + s * s // 2) // (s * s)).astype(np.uint8)  # round half up, in integers: exact
+
+    def _centres(self, image: np.ndarray) -> np.ndarray:
+        """(H s, W s, ...) drawn labels or depth -> (H, W, ...): each block's centre sample."""
+        s = self.ss
+        return image if s == 1 else image[s // 2 :: s, s // 2 :: s]
 
     def depth_of_others(self, exclude: int) -> np.ndarray:
         """Depth (V, H, W) of the current frame with every object of label ``exclude``
@@ -227,11 +250,12 @@ class FrameRenderer:
         out = np.zeros((len(self.world_to_camera), self.height, self.width), np.float32)
         for i in range(len(out)):
             self._aim(i)
-            _, out[i] = self.gl.render(self.scene, flags=pr.RenderFlags.SEG, seg_node_map=keep)
+            _, d = self.gl.render(self.scene, flags=pr.RenderFlags.SEG, seg_node_map=keep)
+            out[i] = self._centres(d)
         return out
 
     def _aim(self, i: int) -> None:
-        K = self.K[i]
+        K = self.K_drawn[i]
         cam = self.cam_node.camera
         cam.fx, cam.fy, cam.cx, cam.cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         self.scene.set_pose(self.cam_node, np.linalg.inv(self.world_to_camera[i]))

@@ -32,7 +32,8 @@ def make_renderer(p: Params, scene: str):
 
     w2c, K, size = scene_cameras(p, scene)
     look = p.render.appearance
-    return FrameRenderer(size, size, w2c, K, look, p.scenes.get(scene).table_size_xy, look.shape_opacity[scene])
+    return FrameRenderer(size, size, w2c, K, look, p.scenes.get(scene).table_size_xy, look.shape_opacity[scene],
+                         look.supersampling[scene])  # fmt: skip
 
 
 def render_trajectory(p: Params, scene: str, traj: dict, renderer) -> dict[str, np.ndarray]:

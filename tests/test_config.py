@@ -544,6 +544,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             1.5,
             "render.appearance.shape_opacity.GranularPush: expected a number in (0, 1], got 1.5",
         ),
+        (
+            "render.appearance.supersampling.FluidPour",
+            2,
+            "render.appearance.supersampling.FluidPour: expected an odd integer in [1, 7], got 2",
+        ),
     ],
 )
 def test_impossible_value(tmp_path, dotted, value, expected):

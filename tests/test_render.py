@@ -195,7 +195,6 @@ def test_supersampled_colour_is_the_block_mean_and_labels_the_centre_sample(tiny
     from intphys.render.run import scene_cameras, set_rasteriser_threads
 
     p = load_params(tiny_repo / "params.yaml")
-    assert p.render.appearance.supersampling["FluidPour"] == 3
     set_rasteriser_threads(1)
     sim = open_sim(tiny_repo / "data" / "sim" / "FluidPour.zarr", "FluidPour")
     traj = read_trajectory(sim, trajectory_ids(sim)[0])
@@ -300,11 +299,6 @@ def test_sim_store_of_another_scale_is_refused(tiny_repo, tmp_path):
         ("fluid: {hue: [95, 125]", "fluid: {hue: [95, 190]", "render.colour_prior.fluid.hue"),
         ("fov_y_deg: 45.0}\n    FluidCubeShake", "fov_y_deg: 180.0}\n    FluidCubeShake", "FluidPour.fov_y_deg"),
         ("      - {hue: [24, 38], saturation: [80, 255], value: [40, 255]}\n", "", "render.appearance.cube_rgb"),
-        (
-            "supersampling: {FluidPour: 3,",
-            "supersampling: {FluidPour: 2,",
-            "render.appearance.supersampling.FluidPour: expected an odd integer in [1, 7], got 2",
-        ),
     ],
 )
 def test_bad_render_params_name_the_key(tmp_path, old, new, key):

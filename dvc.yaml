@@ -393,6 +393,9 @@ stages:
       - dynamics.rotation_augment
       - dynamics.centroid_weight
       - dynamics.frame_average
+      - dynamics.base_motion
+      - dynamics.rollout_dtype
+      - dynamics.domain_clamp
       - points.cube_labels
       - evaluate
     outs:

@@ -263,6 +263,8 @@ dynamics:
     FluidPour: {tiny: float32, default: float32, paper: float32}          #   the CPU has AMX, the same Chamfer to
     FluidCubeShake: {tiny: bfloat16, default: bfloat16, paper: float32}   #   3 digits, README); training float32
     GranularPush: {tiny: bfloat16, default: bfloat16, paper: float32}
+  domain_clamp: true                # rollouts keep object points inside the simulation box (the table top and
+                                    #   walls); rollouts only, training unchanged (README)
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)

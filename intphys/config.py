@@ -714,6 +714,11 @@ class DynamicsParams:
     rollout_dtype: dict[SceneName, dict[ScaleName, Literal["float32", "bfloat16"]]]
     """The precision of the rollouts' per-edge and node products (bfloat16: 2.5-3x faster
     steps on CPUs with AMX, README); training and its validation always run float32."""
+    domain_clamp: bool
+    """Rollouts keep the object points inside the simulation box (``scenes.<Scene>.domain_min``
+    / ``domain_max``: the table top and walls the simulator holds its particles in), as
+    the known shapes bound them; without it a point the network pushes through the table
+    falls for ever. Rollouts only: training is unchanged."""
     base_motion: dict[SceneName, dict[ScaleName, Literal["none", "nearest_shape"]]]
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the

@@ -229,7 +229,9 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
         f"{averaged or 'on no scene'}; each object point moved with its nearest shape point and corrected by the "
         f"network on {based or 'no scene'} (`dynamics.base_motion`); rollout products in bfloat16 on "
-        f"{low or 'no scene'} (`dynamics.rollout_dtype`; training in float32).",
+        f"{low or 'no scene'} (`dynamics.rollout_dtype`; training in float32); rollout points "
+        f"{'held inside' if p.dynamics.domain_clamp else 'not held inside'} the simulation box "
+        f"(`dynamics.domain_clamp`).",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

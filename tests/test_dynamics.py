@@ -352,6 +352,32 @@ def test_base_motion_none_keeps_the_training_config_and_nearest_shape_changes_it
     assert based.st.base_motion == "nearest_shape" and plain.st.base_motion == "none"
 
 
+def test_domain_clamp_holds_rollouts_in_the_box_and_leaves_training_alone(params, tmp_path):
+    ep, model = toy_episode(frames=6, cube=False), net(2)
+    with torch.no_grad():  # every point pushed down and along x, hard: through the floor, out of the box
+        model.predictor[-1].bias.copy_(torch.tensor([10.0, 0.0, -5.0]))
+    lo, hi = (-1.0, -1.0, 0.0), (0.9, 1.0, 1.0)
+    free, boxed = rollout(model, ep, ST), rollout(model, ep, dataclasses.replace(ST, domain=(lo, hi)))
+    assert free[-1][0][:, 2].max() < 0 and free[-1][0][:, 0].min() > 0.9  # without the clamp: gone
+    for pts, _ in boxed:
+        assert (pts >= np.float32(lo)).all() and (pts <= np.float32(hi)).all()
+    np.testing.assert_array_equal(boxed[-1][0][:, 2], 0.0)  # on the table top, exactly
+    np.testing.assert_array_equal(boxed[-1][0][:, 0], np.float32(0.9))  # against the wall
+    inside = ((free[1][0] >= lo) & (free[1][0] <= hi)).all(1)  # first step: a point that stays in is not touched
+    assert inside.any()
+    np.testing.assert_array_equal(boxed[1][0][inside], free[1][0][inside])
+    # from the params: the scene's simulation box; rollouts only, so checkpoints stay valid
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    sc = p.scenes.FluidPour
+    assert p.dynamics.domain_clamp
+    assert step_settings(p, "FluidPour").domain == (tuple(sc.domain_min), tuple(sc.domain_max))
+    off = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, domain_clamp=False))
+    assert step_settings(off, "FluidPour").domain is None
+    tr = Trainer(p, "FluidPour", [ep], [ep], tmp_path / "c.pt")
+    assert tr.st.domain is None
+    assert tr.config == Trainer(off, "FluidPour", [ep], [ep], tmp_path / "d.pt").config
+
+
 # --- the rigid constraint -------------------------------------------------------------
 def test_rigid_fit_recovers_a_known_motion_and_projects_to_an_exact_rigid_motion():
     rng = np.random.default_rng(3)

@@ -71,22 +71,28 @@ class StepSettings:
     """``nearest_shape``: object points start from their nearest shape point's known step."""
     dtype: str = "float32"
     """Precision of the network's products in a step (``DynamicsNet.forward``); training always float32."""
+    domain: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """(low, high) corners of the box each predicted point is clamped into; None: no clamp (training)."""
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
-    """The settings of a rollout step; the Trainer replaces ``turns`` by 1 and ``dtype`` by float32."""
+    """The settings of a rollout step; the Trainer replaces ``turns`` by 1, ``dtype`` by
+    float32 and ``domain`` by None."""
     d = p.dynamics
+    sc = getattr(p.scenes, scene)
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
                         d.spacing_weight if spacing_weight is None else spacing_weight, d.rollout_steps,
                         d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale],
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
-                        d.rollout_dtype[scene][p.scale])  # fmt: skip
+                        d.rollout_dtype[scene][p.scale],
+                        (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None)  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
     """Everything that decides the trained weights (device and threads only change speed)."""
     d = dataclasses.asdict(p.dynamics)
-    for k in ("device", "threads", "sizes", "preview", "frame_average", "rollout_dtype"):  # the last two: rollouts only
+    for k in ("device", "threads", "sizes", "preview", "frame_average", "rollout_dtype", "domain_clamp"):  # the last
+        # three: rollouts only
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]
@@ -148,13 +154,18 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
     batch, slices = batch_graphs(graphs)
     disp = model(batch, st.turns, getattr(torch, st.dtype))
     out = []
+    box = None if st.domain is None else [torch.tensor(c, dtype=disp.dtype, device=disp.device) for c in st.domain]
     for s, sl in zip(states, slices, strict=True):
         d = disp[sl]
+        pos = s.pos + d
+        if box is not None:  # stopped at the wall; a tracked history sees the step that was taken
+            pos = torch.minimum(torch.maximum(pos, box[0]), box[1])
+            d = pos - s.pos
         if st.supervision == "particles":  # tracked: the new displacement enters the history
             hist = torch.cat([d[:, None], s.history[:, :-1]], 1)
         else:
             hist = s.history
-        out.append(PointState(s.pos + d, s.labels, hist))
+        out.append(PointState(pos, s.labels, hist))
     return out
 
 
@@ -223,7 +234,8 @@ class Trainer:
         p = self.params
         self.size = p.dynamics.sizes[p.scale]
         # trained on single steps (turned windows do the averaging's work); frame_average is for rollouts
-        self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1, dtype="float32")
+        self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1, dtype="float32",
+                                      domain=None)  # fmt: skip
         self.config = training_config(p, self.scene, self.spacing_weight)
         torch.manual_seed(p.seed)
         random.seed(p.seed)

@@ -593,11 +593,6 @@ class PointsParams:
     """Which cube a cube cell belongs to: the field's label head's answer, or the vote of
     the input views' colour-prior masks at its projection (the head knows only the cubes
     of the training trajectories)."""
-    cube_vote_erosion: int
-    """Pixels each cube's mask is eroded by before the vote (0: none). An anti-aliased edge
-    pixel blends two colours, and the colour prior can read the blend as a third: yellow
-    over blue water reads green, cube 1's colour; the eroded masks vote from the cubes'
-    inner pixels."""
     regions: dict[SceneName, tuple[float, float, float, float, float, float]]
     """xmin, xmax, ymin, ymax, zmin, zmax of the grid; where the scene's fluid, cubes and
     grains can be."""
@@ -611,8 +606,6 @@ class PointsParams:
     def _validate(self, key: str) -> None:
         for name in ("workers", "threads_per_worker", "coarse_factor", "min_points", "chunk"):
             _positive(getattr(self, name), f"{key}.{name}")
-        if self.cube_vote_erosion < 0:
-            raise ConfigError(f"{key}.cube_vote_erosion: expected an integer >= 0, got {self.cube_vote_erosion}")
         if not 0 < self.coarse_occupancy < 1:
             raise ConfigError(f"{key}.coarse_occupancy: expected a number in (0, 1), got {self.coarse_occupancy}")
         _require(self.cube_threshold, typing.get_args(ScaleName), f"{key}.cube_threshold")

@@ -10,13 +10,12 @@ import torch
 
 from intphys.config import load_params
 from intphys.labels import BACKGROUND, FLUID, SHAPE, cube_label
-from intphys.perception.model import N_LABELS, label_to_class, project_points
+from intphys.perception.model import N_LABELS, label_to_class
 from intphys.perception.rays import pixel_rays
 from intphys.points.extract import (
     ExtractSettings,
     Grid,
     candidate_cells,
-    erode_cube_masks,
     extract_frame,
     in_visual_hull,
     occupancy,
@@ -216,30 +215,6 @@ def test_cube_cells_take_the_cube_the_masks_show_ties_and_unseen_keep_the_fields
     assert vote(c1, shown(c2, c2, FLUID, FLUID, BACKGROUND, c2)) == c2  # views without a cube do not vote
     assert vote(c1, shown(FLUID, FLUID, FLUID, BACKGROUND, BACKGROUND, SHAPE)) == c1  # no cube seen: kept
     assert vote(FLUID, shown(c2, c2, c2, c2, c2, c2)) == FLUID  # only cube cells are voted
-
-
-def test_eroded_cube_masks_drop_a_blended_rim_and_keep_the_cubes_inner_pixels():
-    c1, c2 = cube_label(1), cube_label(2)
-    m = np.full((1, 12, 12), FLUID, np.uint8)
-    m[0, 3:8, 3:8] = c2  # a cube of 5 x 5 pixels ...
-    m[0, 2, 3:8] = c1  # ... with a one-pixel rim the colour prior read as another cube
-    m[0, 0:3, 10:12] = c2  # a cube at the image's border
-    e = erode_cube_masks(m, 1)
-    assert (e[0, 2] != c1).all()  # the rim is gone
-    assert (e[0, 4:7, 4:7] == c2).all() and (e[0, 3, 3:8] == BACKGROUND).all()  # the inner 3 x 3 is kept
-    assert (e[0, 0:2, 11] == c2).all()  # the border does not erode
-    assert (e[m == FLUID] == FLUID).all()  # other labels are untouched
-    assert erode_cube_masks(m, 0) is m
-    # a cell that projects onto the rim no longer votes for the rim's cube
-    w2c, K = cameras()
-    pt = np.array([[0.0, 0.0, 0.5]], np.float32)
-    uv = project_points(torch.from_numpy(pt)[None], torch.from_numpy(w2c), torch.from_numpy(K))[0][0].numpy()
-    rim = np.full((len(w2c), 48, 48), FLUID, np.uint8)
-    for i, (u, v) in enumerate(np.floor(uv[:, 0]).astype(int)):
-        rim[i, v - 3:v + 4, u - 3:u + 4] = c2
-        rim[i, v, u - 3:u + 4] = c1 if i < 4 else c2  # four views see the cell on a c1 line through the c2 cube
-    assert int(vote_cube_labels(pt, np.array([c2], np.uint8), w2c, K, rim)[0]) == c1
-    assert int(vote_cube_labels(pt, np.array([c2], np.uint8), w2c, K, rim, erosion=1)[0]) == c2
 
 
 def test_each_object_is_subsampled_to_its_ratio():

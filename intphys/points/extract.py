@@ -110,33 +110,17 @@ def query_field(
     return torch.cat(sig).numpy(), torch.cat(lab).numpy()
 
 
-def erode_cube_masks(masks: np.ndarray, pixels: int) -> np.ndarray:
-    """``masks`` (V, H, W) with each cube label's region eroded by ``pixels`` (3 x 3
-    steps, within each view; the image border does not erode); the freed pixels become
-    background, other labels are kept."""
-    if pixels <= 0:
-        return masks
-    out = masks.copy()
-    for lab in np.unique(masks[masks >= CUBE0]):
-        region = masks == lab
-        inner = ndimage.binary_erosion(region, np.ones((1, 3, 3), bool), iterations=pixels, border_value=1)
-        out[region & ~inner] = BACKGROUND
-    return out
-
-
 def vote_cube_labels(
-    points: np.ndarray, labels: np.ndarray, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray, erosion: int = 0
+    points: np.ndarray, labels: np.ndarray, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray
 ) -> np.ndarray:  # fmt: skip
     """``labels`` (N,) with each cube cell's (label >= CUBE0) replaced by the cube label
     that most input views' ``masks`` (V, H, W) show where its centre projects; views that
     show no cube there do not vote, ties go to the field's label, and a cell no view shows
     as a cube keeps it. The label head knows only the cubes of the training trajectories
-    (Extrapolate adds a third); the colour prior tells every cube apart. With ``erosion``
-    the cubes' masks are eroded by that many pixels first (``erode_cube_masks``)."""
+    (Extrapolate adds a third); the colour prior tells every cube apart."""
     cube = np.flatnonzero(labels >= CUBE0)
     if len(cube) == 0:
         return labels
-    masks = erode_cube_masks(masks, erosion)
     _, shown = pixels_under(points[cube], w2c, K, masks)
     shown = shown.astype(np.int64)
     n_cubes = int(max(shown.max(), labels[cube].max())) - CUBE0 + 1
@@ -169,8 +153,6 @@ class ExtractSettings:
     """Cube cells take their instance from the masks' vote (``vote_cube_labels``)."""
     cube_threshold: float | None = None
     """Occupancy a kept cube cell exceeds; None: ``threshold``."""
-    cube_vote_erosion: int = 0
-    """Pixels the cubes' masks are eroded by before the vote."""
 
 
 def candidate_cells(
@@ -213,7 +195,7 @@ def extract_frame(
     keep = (1.0 - np.exp(-sigma * st.grid.delta) > bar) & (labels != BACKGROUND) & (labels != SHAPE)
     pts, labels = pts[keep], labels[keep]
     if st.cube_votes:
-        labels = vote_cube_labels(pts, labels, w2c, K, masks, st.cube_vote_erosion)
+        labels = vote_cube_labels(pts, labels, w2c, K, masks)
     out_p, out_l = [], []
     for lab in np.unique(labels):
         sel = np.flatnonzero(labels == lab)

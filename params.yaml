@@ -212,6 +212,8 @@ points:
   chunk: 16384                      # points per query of the field
   cube_labels: masks                # which cube a cube cell is: head (the field's label head) | masks (the
                                     #   input views' colour-prior masks vote; the head never saw a third cube)
+  cube_vote_dilation: 0             # pixels the cubes' masks grow by (into no other cube) before the vote; 1
+                                    #   with anti-aliased renders, whose masks lose the cubes' blended edges (README)
   regions:                          # xmin xmax ymin ymax zmin zmax of the grid: where water, cubes, grains go
     FluidPour: [-2.1, 2.4, -0.9, 0.9, 0.0, 3.3]
     FluidCubeShake: [-1.5, 1.5, -1.5, 1.5, 0.0, 1.2]

@@ -593,6 +593,11 @@ class PointsParams:
     """Which cube a cube cell belongs to: the field's label head's answer, or the vote of
     the input views' colour-prior masks at its projection (the head knows only the cubes
     of the training trajectories)."""
+    cube_vote_dilation: int
+    """Pixels each cube's mask grows by, into pixels no cube holds, before the vote (0:
+    none). A cell near a cube's edge may project just outside its silhouette, and there it
+    casts no vote; anti-aliased renders' colour-prior masks lose the blended edge pixels
+    too. Pixels two cubes grow into stay as they were."""
     regions: dict[SceneName, tuple[float, float, float, float, float, float]]
     """xmin, xmax, ymin, ymax, zmin, zmax of the grid; where the scene's fluid, cubes and
     grains can be."""
@@ -606,6 +611,8 @@ class PointsParams:
     def _validate(self, key: str) -> None:
         for name in ("workers", "threads_per_worker", "coarse_factor", "min_points", "chunk"):
             _positive(getattr(self, name), f"{key}.{name}")
+        if self.cube_vote_dilation < 0:
+            raise ConfigError(f"{key}.cube_vote_dilation: expected an integer >= 0, got {self.cube_vote_dilation}")
         if not 0 < self.coarse_occupancy < 1:
             raise ConfigError(f"{key}.coarse_occupancy: expected a number in (0, 1), got {self.coarse_occupancy}")
         _require(self.cube_threshold, typing.get_args(ScaleName), f"{key}.cube_threshold")

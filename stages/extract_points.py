@@ -127,6 +127,8 @@ def main(argv: list[str] | None = None) -> None:
     attrs = {"scale": p.scale, "grid": list(st.grid.shape), "region": list(st.grid.region),
              "occupancy_threshold": st.threshold, "cube_threshold": st.cube_threshold,
              "cube_labels": p.points.cube_labels, "fps_ratio": st.fps_ratio, "dt": sim.attrs["dt"]}  # fmt: skip
+    if st.cube_vote_dilation:  # recorded where it acts: the stores written before the key stay as they were
+        attrs["cube_vote_dilation"] = st.cube_vote_dilation
     init = (p, args.scene, args.render, args.sim, args.checkpoint)
     with atomic_store(args.out, args.scene, attrs) as root:
         root.create_group("trajectories")

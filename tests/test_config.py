@@ -549,6 +549,7 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             2,
             "render.appearance.supersampling.FluidPour: expected an odd integer in [1, 7], got 2",
         ),
+        ("points.cube_vote_dilation", -1, "points.cube_vote_dilation: expected an integer >= 0, got -1"),
     ],
 )
 def test_impossible_value(tmp_path, dotted, value, expected):

@@ -9,13 +9,14 @@ import pytest
 import torch
 
 from intphys.config import load_params
-from intphys.labels import BACKGROUND, FLUID, SHAPE, cube_label
-from intphys.perception.model import N_LABELS, label_to_class
+from intphys.labels import BACKGROUND, CUBE0, FLUID, SHAPE, cube_label
+from intphys.perception.model import N_LABELS, label_to_class, project_points
 from intphys.perception.rays import pixel_rays
 from intphys.points.extract import (
     ExtractSettings,
     Grid,
     candidate_cells,
+    dilate_cube_masks,
     extract_frame,
     in_visual_hull,
     occupancy,
@@ -215,6 +216,32 @@ def test_cube_cells_take_the_cube_the_masks_show_ties_and_unseen_keep_the_fields
     assert vote(c1, shown(c2, c2, FLUID, FLUID, BACKGROUND, c2)) == c2  # views without a cube do not vote
     assert vote(c1, shown(FLUID, FLUID, FLUID, BACKGROUND, BACKGROUND, SHAPE)) == c1  # no cube seen: kept
     assert vote(FLUID, shown(c2, c2, c2, c2, c2, c2)) == FLUID  # only cube cells are voted
+
+
+def test_dilated_cube_masks_grow_into_free_pixels_only_and_let_an_edge_cell_vote():
+    c0, c1, c2 = cube_label(0), cube_label(1), cube_label(2)
+    m = np.full((1, 12, 12), FLUID, np.uint8)
+    m[0, 0:2, :] = SHAPE
+    m[0, 3, 2:5] = SHAPE  # a wall's edge just above cube 1
+    m[0, 4:7, 2:5] = c1
+    m[0, 4:7, 6:9] = c2  # one free column between the two cubes
+    m[0, 10:12, 10:12] = c0  # in the image's corner
+    d = dilate_cube_masks(m, 1)
+    assert (d[0, 3:8, 1] == c1).all() and (d[0, 3:8, 9] == c2).all()  # each grew by a pixel
+    assert (d[0, 4:7, 5] == FLUID).all()  # the column both reach stays as it was
+    assert (d[0, 9, 9:12] == c0).all() and (d[0, 10:12, 9] == c0).all()
+    assert (d[0, 3, 2:5] == c1).all() and (d[0, 0:2] == SHAPE).all()  # any pixel no cube holds, only within reach
+    assert (d[m >= CUBE0] == m[m >= CUBE0]).all()  # no cube pixel changes hands
+    assert dilate_cube_masks(m, 0) is m
+    # a cell whose centre projects just beside the cube's silhouette in every view votes with the dilation
+    w2c, K = cameras()
+    pt = np.array([[0.0, 0.0, 0.5]], np.float32)
+    uv = project_points(torch.from_numpy(pt)[None], torch.from_numpy(w2c), torch.from_numpy(K))[0][0].numpy()
+    beside = np.full((len(w2c), 48, 48), FLUID, np.uint8)
+    for i, (u, v) in enumerate(np.floor(uv[:, 0]).astype(int)):
+        beside[i, v - 3:v + 4, u + 1:u + 6] = c2  # the cube begins one pixel right of the cell's pixel
+    assert int(vote_cube_labels(pt, np.array([c1], np.uint8), w2c, K, beside)[0]) == c1  # no vote: the head's
+    assert int(vote_cube_labels(pt, np.array([c1], np.uint8), w2c, K, beside, dilation=1)[0]) == c2
 
 
 def test_each_object_is_subsampled_to_its_ratio():

@@ -110,17 +110,35 @@ def query_field(
     return torch.cat(sig).numpy(), torch.cat(lab).numpy()
 
 
+def dilate_cube_masks(masks: np.ndarray, pixels: int) -> np.ndarray:
+    """``masks`` (V, H, W) with each cube label's region grown by ``pixels`` (3 x 3 steps,
+    within each view) into the pixels no cube holds; a pixel two cubes grow into keeps
+    its label, other labels are never overwritten by one another."""
+    if pixels <= 0:
+        return masks
+    step = np.ones((1, 3, 3), bool)
+    cubes = [lab for lab in np.unique(masks) if lab >= CUBE0]
+    grown = {lab: ndimage.binary_dilation(masks == lab, step, iterations=pixels) for lab in cubes}
+    reach = np.sum([g.astype(np.int8) for g in grown.values()], axis=0) if cubes else 0
+    out = masks.copy()
+    for lab, g in grown.items():
+        out[g & (masks < CUBE0) & (reach == 1)] = lab
+    return out
+
+
 def vote_cube_labels(
-    points: np.ndarray, labels: np.ndarray, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray
+    points: np.ndarray, labels: np.ndarray, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray, dilation: int = 0
 ) -> np.ndarray:  # fmt: skip
     """``labels`` (N,) with each cube cell's (label >= CUBE0) replaced by the cube label
     that most input views' ``masks`` (V, H, W) show where its centre projects; views that
     show no cube there do not vote, ties go to the field's label, and a cell no view shows
     as a cube keeps it. The label head knows only the cubes of the training trajectories
-    (Extrapolate adds a third); the colour prior tells every cube apart."""
+    (Extrapolate adds a third); the colour prior tells every cube apart. With ``dilation``
+    the cubes' masks grow by that many pixels first (``dilate_cube_masks``)."""
     cube = np.flatnonzero(labels >= CUBE0)
     if len(cube) == 0:
         return labels
+    masks = dilate_cube_masks(masks, dilation)
     _, shown = pixels_under(points[cube], w2c, K, masks)
     shown = shown.astype(np.int64)
     n_cubes = int(max(shown.max(), labels[cube].max())) - CUBE0 + 1
@@ -153,6 +171,8 @@ class ExtractSettings:
     """Cube cells take their instance from the masks' vote (``vote_cube_labels``)."""
     cube_threshold: float | None = None
     """Occupancy a kept cube cell exceeds; None: ``threshold``."""
+    cube_vote_dilation: int = 0
+    """Pixels the cubes' masks grow by before the vote."""
 
 
 def candidate_cells(
@@ -195,7 +215,7 @@ def extract_frame(
     keep = (1.0 - np.exp(-sigma * st.grid.delta) > bar) & (labels != BACKGROUND) & (labels != SHAPE)
     pts, labels = pts[keep], labels[keep]
     if st.cube_votes:
-        labels = vote_cube_labels(pts, labels, w2c, K, masks)
+        labels = vote_cube_labels(pts, labels, w2c, K, masks, st.cube_vote_dilation)
     out_p, out_l = [], []
     for lab in np.unique(labels):
         sel = np.flatnonzero(labels == lab)

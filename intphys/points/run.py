@@ -37,6 +37,7 @@ def extract_settings(p: Params, scene: str) -> ExtractSettings:
         min_points=pt.min_points,
         chunk=pt.chunk,
         cube_votes=pt.cube_labels == "masks",
+        cube_vote_dilation=pt.cube_vote_dilation,
     )
 
 

@@ -153,8 +153,8 @@ render:
     sphere_subdivisions: 0          # 20-triangle grains: 4x fewer triangles than 1, same masks
     shape_opacity: {FluidPour: 0.3, FluidCubeShake: 1.0, GranularPush: 1.0}   # glass cups: the water inside them is seen
     supersampling: {FluidPour: 1, FluidCubeShake: 1, GranularPush: 1}   # odd s: s x s samples per colour pixel (anti-
-                                    #   aliasing, as FleX's 8x multisampling), labels at the centre sample; 3 measured, not
-                                    #   yet the default: every trained stage would rerun (README, the renderer)
+                                    #   aliasing, as FleX's 8x multisampling), labels at the centre sample; 3 rebuilt on
+                                    #   every stage (with cube_vote_dilation 1): not the default (README, the renderer)
   colour_prior:                     # OpenCV HSV (hue 0-179); a lower hue bound above the upper wraps
     fluid: {hue: [95, 125], saturation: [80, 255], value: [40, 255]}
     granular: {hue: [8, 21], saturation: [80, 255], value: [40, 255]}

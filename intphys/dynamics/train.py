@@ -54,6 +54,9 @@ log = logging.getLogger("intphys.dynamics")
 RESUMABLE = ("epochs", "checkpoint_every")
 """Size params a checkpoint may resume under other values of: more epochs continue a run."""
 
+ROLLOUT_ONLY = ("frame_average", "rollout_dtype", "domain_clamp")
+"""Dynamics params that change the rollouts but not training: left out of the training config."""
+
 
 @dataclass(frozen=True)
 class StepSettings:
@@ -91,8 +94,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
     """Everything that decides the trained weights (device and threads only change speed)."""
     d = dataclasses.asdict(p.dynamics)
-    for k in ("device", "threads", "sizes", "preview", "frame_average", "rollout_dtype", "domain_clamp"):  # the last
-        # three: rollouts only
+    for k in ("device", "threads", "sizes", "preview", *ROLLOUT_ONLY):
         d.pop(k)
     d["radius"] = d["radius"][scene][p.scale]
     d["spacing_d_min"] = d["spacing_d_min"][scene][p.scale]

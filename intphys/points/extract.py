@@ -113,13 +113,13 @@ def query_field(
 def dilate_cube_masks(masks: np.ndarray, pixels: int) -> np.ndarray:
     """``masks`` (V, H, W) with each cube label's region grown by ``pixels`` (3 x 3 steps,
     within each view) into the pixels no cube holds; a pixel two cubes grow into keeps
-    its label, other labels are never overwritten by one another."""
+    its label."""
     if pixels <= 0:
         return masks
+    cubes = np.unique(masks[masks >= CUBE0])
     step = np.ones((1, 3, 3), bool)
-    cubes = [lab for lab in np.unique(masks) if lab >= CUBE0]
     grown = {lab: ndimage.binary_dilation(masks == lab, step, iterations=pixels) for lab in cubes}
-    reach = np.sum([g.astype(np.int8) for g in grown.values()], axis=0) if cubes else 0
+    reach = sum(g.astype(np.int8) for g in grown.values())
     out = masks.copy()
     for lab, g in grown.items():
         out[g & (masks < CUBE0) & (reach == 1)] = lab

@@ -341,6 +341,7 @@ stages:
       - intphys/config.py
       - intphys/labels.py
       - intphys/report.py
+      - intphys/metrics
       - intphys/io
       - intphys/perception
       - intphys/points

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from intphys.config import SCENES, Params
+from intphys.metrics.paired import compare
 
 SPLITS = ("ind", "ood")
 SPLIT_NAMES = {"ind": "InD", "ood": "OoD"}
@@ -112,6 +113,37 @@ def claims(t1: dict, roll: dict, ablation: dict | None, wide: dict | None) -> di
     return out
 
 
+def paired_table(dynamics: dict[str, dict], baselines: dict[str, dict], ablation: dict | None,
+                 wide: dict | None) -> dict:  # fmt: skip
+    """Paired comparisons (``intphys.metrics.paired.compare``: the ratio of the mean
+    horizon Chamfer to the particles over the trajectories both rolled out, its 95%
+    bootstrap interval and the trajectories won): per scene and split ours against
+    static, follow_shape and NeRF-dy; GranularPush with the spacing loss against
+    without; per pusher width ours against the trivial predictors."""
+    out: dict = {"rollout": {}}
+    for scene in SCENES:
+        for split in SPLITS:
+            d = dynamics[scene].get(split, {})
+            b = baselines[scene].get("nerfdy", {}).get(split, {}).get("rollout", {})
+            out["rollout"][f"{scene}/{split}"] = {
+                "static": compare(d, "model", d, "static"),
+                "follow_shape": compare(d, "model", d, "follow_shape"),
+                "nerfdy": compare(d, "model", b, "nerfdy"),
+            }
+    if ablation is not None:
+        out["ablation"] = {split: compare(dynamics["GranularPush"].get(split, {}), "model", ablation.get(split, {}),
+                                          "model") for split in SPLITS}  # fmt: skip
+    if wide is not None:
+        out["wide_pusher"] = {w: {k: compare(v, "model", v, k) for k in ("static", "follow_shape")}
+                              for w, v in sorted(wide.items(), key=lambda kv: float(kv[0][1:]))}  # fmt: skip
+    return out
+
+
+def sure(c: dict | None) -> bool | None:
+    """Whether a paired comparison's whole 95% interval lies below 1 (None: no interval)."""
+    return None if c is None or c["high"] is None else c["high"] < 1.0
+
+
 def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a is not None and b and math.isfinite(a) and math.isfinite(b) else None
 
@@ -195,8 +227,39 @@ def _bold_best(values: list[float | None], digits: int, low: bool) -> list[str]:
     return [f"**{_fmt(v, digits)}**" if v is not None and v == best else _fmt(v, digits) for v in values]
 
 
+def _paired(c: dict | None) -> str:
+    """A paired comparison as "ratio [low, high], wins/trajectories"; "—" without one."""
+    if c is None or c["ratio"] is None:
+        return "—"
+    return f"{c['ratio']:.3f} [{c['low']:.3f}, {c['high']:.3f}], {c['wins']}/{c['trajectories']}"
+
+
+def paired_text(paired: dict) -> list[str]:
+    """The report's section on how sure each rollout comparison is."""
+    L = ["", "## How sure the rollout comparisons are", "",
+         "Each entry pairs two predictors trajectory by trajectory, on the Chamfer distance to the particles: the "
+         "ratio of their mean horizon Chamfer over the test trajectories (below 1: the first is lower), its 95% "
+         "percentile bootstrap interval (10,000 draws of the trajectories with replacement, each pair kept together) "
+         "and the trajectories the first wins. An interval that holds 1 means these trajectories do not say which "
+         "of the two is lower.", "",
+         "| scene | split | ours / static | ours / follow_shape | ours / NeRF-dy |",
+         "|---|---|---|---|---|"]  # fmt: skip
+    for cell, c in paired["rollout"].items():
+        scene, split = cell.split("/")
+        L.append(f"| {scene} | {SPLIT_NAMES[split]} | {_paired(c['static'])} | {_paired(c['follow_shape'])} | "
+                 f"{_paired(c['nerfdy'])} |")  # fmt: skip
+    if paired.get("ablation") is not None:
+        L += ["", "| GranularPush | with the spacing loss / without |", "|---|---|"]
+        L += [f"| {SPLIT_NAMES[x]} | {_paired(paired['ablation'][x])} |" for x in SPLITS]
+    if paired.get("wide_pusher") is not None:
+        L += ["", "| pusher | ours / static | ours / follow_shape |", "|---|---|---|"]
+        L += [f"| {w[1:]}x | {_paired(v['static'])} | {_paired(v['follow_shape'])} |"
+              for w, v in paired["wide_pusher"].items()]  # fmt: skip
+    return L
+
+
 def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: dict,
-                  baseline_train: dict, figures: list[str]) -> str:  # fmt: skip
+                  baseline_train: dict, figures: list[str], paired: dict | None = None) -> str:  # fmt: skip
     """reports/results.md: the tables from the metrics, the figures, the claims."""
     size, bsize = p.perception.sizes[p.scale], p.baselines.sizes[p.scale]
     dsize = p.dynamics.sizes[p.scale]
@@ -273,8 +336,10 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         for w, v in wide.items():
             vals = _bold_best([v["model"], v["static"], v["follow_shape"]], 4, True)
             L.append(f"| {w[1:]}x | {_fmt(v['width'], 2)} | " + " | ".join(vals) + " |")
+    if paired is not None:
+        L += paired_text(paired)
     L += ["", "## The paper's claims on this data", ""]
-    L += claims_text(t1, roll, abl, wide, ok)
+    L += claims_text(t1, roll, abl, wide, ok, paired)
     L += ["", "## Baselines' training", "", "| scene | model | steps | training seconds (all runs) |",
           "|---|---|---|---|"]  # fmt: skip
     for s in SCENES:
@@ -286,19 +351,30 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     return "\n".join(L)
 
 
-def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: dict) -> list[str]:
+def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: dict,
+                paired: dict | None = None) -> list[str]:  # fmt: skip
     def cells(d: dict, key: str) -> str:
         good = [c for c, v in d.items() if v[key]]
         bad = [c for c, v in d.items() if not v[key]]
         return f"holds in {len(good)} of {len(d)} cells" + (f"; not in {', '.join(bad)}" if bad else "")
+
+    def sure_in(against: tuple[str, ...]) -> str:  # the cells whose intervals lie below 1 against every one named
+        if paired is None:
+            return ""
+        d = paired["rollout"]
+        good = [c for c, v in d.items() if all(sure(v[k]) for k in against)]
+        bad = [c for c, v in d.items() if c not in good]
+        return (f"; its 95% interval lies below 1 in {len(good)} of {len(d)} cells"
+                + (f" (not in {', '.join(bad)})" if bad else ""))  # fmt: skip
 
     out = [
         "- *Ours reconstructs held-out views better than AE and NeRF-dy* (MSE): "
         f"{cells(ok['table1'], 'mse_beats_both')}.",
         f"- Same, SSIM: {cells(ok['table1'], 'ssim_beats_both')}.",
         f"- *Ours beats NeRF-dy on long open-loop rollouts* (Chamfer to the particles): "
-        f"{cells(ok['rollout'], 'beats_nerfdy')}.",
-        f"- *Ours beats the trivial predictors* (issue 6's target): {cells(ok['rollout'], 'beats_trivial')}.",
+        f"{cells(ok['rollout'], 'beats_nerfdy')}{sure_in(('nerfdy',))}.",
+        f"- *Ours beats the trivial predictors* (issue 6's target): {cells(ok['rollout'], 'beats_trivial')}"
+        f"{sure_in(('static', 'follow_shape'))}.",
     ]
     gaps = [f"{s} {_fmt(r[0], 2)}x InD, {_fmt(r[1], 2)}x OoD" for s, r in ok["mse_ratio_nerfdy_over_ours"].items()]
     grows = [s for s, v in ok["gap_grows_ood"].items() if v]
@@ -308,8 +384,12 @@ def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: d
         parts = [f"{SPLIT_NAMES[x]} {_fmt(abl['with'][x], 4)} with, {_fmt(abl['without'][x], 4)} without"
                  for x in SPLITS]  # fmt: skip
         held = [SPLIT_NAMES[x] for x in SPLITS if ok["spacing_loss_helps"][x]]
+        intervals = ""
+        if paired is not None and paired.get("ablation") is not None:
+            shown = [f"{SPLIT_NAMES[x]} {_paired(paired['ablation'][x])}" for x in SPLITS]
+            intervals = f" (with over without, paired: {'; '.join(shown)})"
         out.append(f"- *The spacing loss helps, more so OoD*: {'; '.join(parts)}; it helps in "
-                   f"{', '.join(held) if held else 'neither split'}.")  # fmt: skip
+                   f"{', '.join(held) if held else 'neither split'}{intervals}.")  # fmt: skip
     if wide is not None:
         held = [w for w, v in ok["wide_pusher_beats_trivial"].items() if v]
         out.append(f"- *Reasonable predictions with a wider pusher*: the model beats both trivial predictors at "

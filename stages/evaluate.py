@@ -26,6 +26,7 @@ from intphys.report import (  # noqa: E402
     ablation_table,
     claims,
     comparison_gif,
+    paired_table,
     plot_curves,
     read_curves,
     render_report,
@@ -74,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
     abl = ablation_table(dynamics["GranularPush"], ablation)
     wide = wide_table(wide_m)
     ok = claims(t1, roll, abl, wide)
+    paired = paired_table(dynamics, baselines, ablation, wide_m)
 
     report = Path(args.report)
     fig_dir = report.parent / "figures"
@@ -127,12 +129,13 @@ def main(argv: list[str] | None = None) -> None:
             figures.append(path)
 
     rel = [os.path.relpath(f, report.parent) for f in figures]
-    text = render_report(p, t1, roll, abl, wide, ok, baselines, rel)
+    text = render_report(p, t1, roll, abl, wide, ok, baselines, rel, paired)
     report.parent.mkdir(parents=True, exist_ok=True)
     tmp = report.with_name(f".{report.name}.tmp-{os.getpid()}")
     tmp.write_text(text)
     os.replace(tmp, report)
-    write_json(args.metrics, {"table1": t1, "rollout": roll, "ablation": abl, "wide_pusher": wide, "claims": ok})
+    write_json(args.metrics, {"table1": t1, "rollout": roll, "ablation": abl, "wide_pusher": wide, "claims": ok,
+                              "paired": paired})  # fmt: skip
     log.info("Table 1 holds in all cells: %s; rollouts beat NeRF-dy in all cells: %s -> %s", ok["table1_all"],
              ok["rollout_all"], report)  # fmt: skip
 

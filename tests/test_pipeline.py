@@ -137,6 +137,21 @@ def check_evaluate_outputs(repo: Path) -> None:
         for cell in v.values():
             for pred in cell.values():
                 assert pred["truth"] is None or math.isfinite(pred["truth"])
+    # the paired comparisons: on every cell, from the per-trajectory values the training stages wrote
+    assert "## How sure the rollout comparisons are" in report
+    for scene in SCENES:
+        dyn = json.loads((repo / "metrics" / "dynamics" / f"{scene}.json").read_text())
+        for split in ("ind", "ood"):
+            ids = dyn[split]["trajectory_ids"]
+            assert len(ids) == len(dyn[split]["model"]["truth"]["per_trajectory"]) > 0
+            for other, c in ev["paired"]["rollout"][f"{scene}/{split}"].items():
+                # the tiny NeRF-dy may decode no points of a trajectory: that one is not paired
+                assert c["trajectories"] == len(ids) if other != "nerfdy" else c["trajectories"] <= len(ids)
+                if c["ratio"] is None and other == "nerfdy":
+                    continue
+                assert 0 <= c["wins"] <= c["trajectories"] and c["low"] <= c["high"]
+                assert all(math.isfinite(c[k]) and c[k] >= 0 for k in ("ratio", "low", "high"))
+    assert set(ev["paired"]["ablation"]) == {"ind", "ood"} and set(ev["paired"]["wide_pusher"]) == {"w1", "w2", "w5"}
     figures = repo / "reports" / "figures"
     for name in [f"chamfer_{s}.png" for s in SCENES] + ["ablation_spacing_GranularPush.png", "wide_pusher.png"]:
         assert (figures / name).stat().st_size > 0

@@ -94,3 +94,91 @@ def test_the_baselines_training_table_shows_the_summed_seconds_or_a_dash_when_un
     md = render_report(p, t1, roll, None, None, claims(t1, roll, None, None), train, [])
     assert "| FluidPour | NeRF-dy | 4800 | 321.5 |" in md
     assert "| GranularPush | AE | 4800 | — |" in md and "None" not in md
+
+
+def test_paired_ratio_against_the_naive_reference_and_by_hand():
+    from intphys.metrics.paired import paired_ratio, paired_ratio_naive
+
+    rng = np.random.default_rng(3)
+    b = rng.uniform(0.5, 1.5, 9)
+    a = b * rng.uniform(0.8, 1.1, 9)
+    fast, naive = paired_ratio(a, b, resamples=500, seed=7), paired_ratio_naive(a, b, resamples=500, seed=7)
+    assert fast["wins"] == naive["wins"] and fast["trajectories"] == naive["trajectories"] == 9
+    for k in ("ratio", "low", "high"):
+        assert abs(fast[k] - naive[k]) < 1e-12
+    assert fast["low"] <= fast["ratio"] <= fast["high"]
+    assert paired_ratio(a, b, resamples=500, seed=7) == fast  # seeded: the same interval every run
+    # by hand: a is half of b on every trajectory, so every draw's ratio is 0.5 and a wins all
+    assert paired_ratio(b / 2, b) == {"ratio": 0.5, "low": 0.5, "high": 0.5, "wins": 9, "trajectories": 9}
+    # equal predictors: ratio 1 inside its own interval, no wins; nothing to compare: no ratio
+    same = paired_ratio(b, b)
+    assert same["ratio"] == 1.0 and same["wins"] == 0 and abs(same["low"] - 1) < 1e-12
+    assert paired_ratio(np.zeros(0), np.zeros(0)) == {"ratio": None, "low": None, "high": None, "wins": None,
+                                                      "trajectories": 0}  # fmt: skip
+    # one trajectory far behind, the rest slightly ahead: a lower mean, but an interval over 1
+    a2, b2 = np.array([1.0, 1.0, 1.0, 1.0, 3.0]), np.array([1.1, 1.1, 1.1, 1.1, 1.1])
+    r = paired_ratio(a2, b2)
+    assert r["wins"] == 4 and r["ratio"] > 1 and r["low"] < 1 < r["high"]
+
+
+def test_paired_values_join_on_trajectory_ids_and_skip_missing_values():
+    from intphys.metrics.paired import compare, paired_values
+
+    a, b = paired_values(["t1", "t2", "t3"], [0.1, None, 0.3], ["t3", "t1", "t2"], [0.6, 0.2, 0.4])
+    np.testing.assert_array_equal(a, [0.1, 0.3])
+    np.testing.assert_array_equal(b, [0.2, 0.6])
+    s = {"trajectory_ids": ["t1", "t2"], "model": {"truth": {"per_trajectory": [1.0, 2.0]}},
+         "static": {"truth": {"per_trajectory": [2.0, 4.0]}}}  # fmt: skip
+    assert compare(s, "model", s, "static")["ratio"] == 0.5
+    assert compare({"model": {"truth": {}}}, "model", s, "static") is None  # metrics from before the lists
+
+
+def test_summarise_curves_keeps_each_trajectorys_horizon_mean_beside_its_id():
+    from intphys.dynamics.evaluate import summarise_curves
+
+    per = {"model/truth": [np.array([1.0, 3.0, np.nan]), np.array([np.nan, np.nan, np.nan]), np.array([2.0, 2, 2])]}
+    summary, _ = summarise_curves(per, ("model",), 3, ["a", "b", "c"])
+    assert summary["trajectory_ids"] == ["a", "b", "c"]
+    assert summary["model"]["truth"]["per_trajectory"] == [2.0, None, 2.0]
+    assert summary["model"]["extracted"]["per_trajectory"] == [None, None, None]  # no curves: none for each
+    assert summarise_curves({}, ("model",), 3, [])[0]["model"]["truth"]["per_trajectory"] == []
+    assert "per_trajectory" not in summarise_curves(per, ("model",), 3)[0]["model"]["truth"]  # without ids
+
+
+def test_the_report_says_how_sure_each_rollout_comparison_is():
+    from intphys.config import load_params
+    from intphys.report import paired_table, render_report
+
+    from .conftest import REPO
+
+    p = load_params(REPO / "params.yaml")
+    perception, baselines, dynamics = _hand_made()
+    ids = ["t1", "t2", "t3", "t4"]
+
+    def split(model: list[float], static: list[float], follow: list[float]) -> dict:
+        mk = lambda v: {"truth": {"chamfer_mean": float(np.mean(v)), "steps_with_value": 40,  # noqa: E731
+                                  "per_trajectory": v}}  # fmt: skip
+        return {"trajectory_ids": ids, "model": mk(model), "static": mk(static), "follow_shape": mk(follow)}
+
+    for s in SCENES:
+        dynamics[s] = {x: split([0.1, 0.1, 0.1, 0.1], [0.3] * 4, [0.4] * 4) for x in ("ind", "ood")}
+        for x in ("ind", "ood"):
+            baselines[s]["nerfdy"][x]["rollout"] = {"trajectory_ids": ids[::-1], "nerfdy": {
+                "truth": {"chamfer_mean": 0.5, "steps_with_value": 40, "per_trajectory": [0.5] * 4}}}
+    # FluidCubeShake InD: ahead of follow_shape on average, but only by one trajectory's luck
+    dynamics["FluidCubeShake"]["ind"] = split([0.30, 0.30, 0.30, 0.05], [0.9] * 4, [0.25, 0.25, 0.25, 0.25])
+    t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
+    ok = claims(t1, roll, None, None)
+    paired = paired_table(dynamics, baselines, None, None)
+    st = paired["rollout"]["FluidPour/ind"]["static"]
+    assert st["wins"] == st["trajectories"] == 4
+    np.testing.assert_allclose([st["ratio"], st["low"], st["high"]], 1 / 3)
+    fcs = paired["rollout"]["FluidCubeShake/ind"]["follow_shape"]
+    assert fcs["wins"] == 1 and fcs["ratio"] < 1 < fcs["high"]
+    assert ok["rollout"]["FluidCubeShake/ind"]["beats_trivial"]  # the mean says it holds ...
+    train = {s: {m: {"train": {"steps": 1, "seconds": 1.0}} for m in ("nerfdy", "ae")} for s in SCENES}
+    md = render_report(p, t1, roll, None, None, ok, train, [], paired)
+    assert "| FluidPour | InD | 0.333 [0.333, 0.333], 4/4 | 0.250 [0.250, 0.250], 4/4 | 0.200 [0.200, 0.200], 4/4 |" \
+        in md  # fmt: skip
+    # ... and the claim says the interval does not
+    assert "its 95% interval lies below 1 in 5 of 6 cells (not in FluidCubeShake/ind)" in md

@@ -72,6 +72,7 @@ def evaluate_rollouts(
     points): horizon-mean Chamfer against the extracted points and the simulator's
     particles, the mean curves, and the first episode's rollout."""
     per: dict[str, list[np.ndarray]] = {}
+    ids = []
     first = None
     empty = (np.zeros((0, 3), np.float32), np.zeros(0, np.uint8))
     for i, ep in enumerate(episodes):
@@ -79,6 +80,7 @@ def evaluate_rollouts(
         if start is None:
             frames = [empty] * ep.length
         else:
+            ids.append(ep.traj_id)
             g = render[f"trajectories/{ep.traj_id}"]
             frames = [empty] * start + latent_rollout(model, g["rgb"][...], g["mask"][...], actions[ep.traj_id],
                                                       start, w2c, K, st)  # fmt: skip
@@ -90,6 +92,6 @@ def evaluate_rollouts(
         if i == 0:
             first = frames
     horizon = max((ep.length for ep in episodes), default=1) - 1
-    summary, mean_curves = summarise_curves(per, ("nerfdy",), horizon)
+    summary, mean_curves = summarise_curves(per, ("nerfdy",), horizon, ids)
     summary["trajectories"] = len(episodes)
     return summary, mean_curves, first

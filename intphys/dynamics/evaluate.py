@@ -60,23 +60,31 @@ def evaluate_split(
             for target, c in curves(ep, frames[start:], start).items():  # indexed by steps since the start
                 per.setdefault(f"{name}/{target}", []).append(np.pad(c, (0, start), constant_values=np.nan))
     horizon = max((ep.length for ep in episodes), default=1) - 1
-    summary, mean_curves = summarise_curves(per, PREDICTORS, horizon)
+    ids = [ep.traj_id for ep, s in zip(episodes, starts, strict=True) if s is not None]
+    summary, mean_curves = summarise_curves(per, PREDICTORS, horizon, ids)
     summary["trajectories"] = len(episodes)
     summary["trajectories_without_points"] = sum(s is None for s in starts)
     summary["trajectories_starting_later"] = sum(s is not None and s > 0 for s in starts)
     return summary, mean_curves, first
 
 
-def summarise_curves(per: dict[str, list[np.ndarray]], predictors: tuple[str, ...],
-                     horizon: int) -> tuple[dict, dict[str, np.ndarray]]:  # fmt: skip
+def summarise_curves(per: dict[str, list[np.ndarray]], predictors: tuple[str, ...], horizon: int,
+                     ids: list[str] | None = None) -> tuple[dict, dict[str, np.ndarray]]:  # fmt: skip
     """Per-trajectory curves ``per["<predictor>/<target>"]`` (NaN-padded, indexed by
     steps since each rollout's start) -> per predictor and target the horizon mean, the
     mean of each trajectory's final value and the steps with a value; and the mean
-    curve per step. Every predictor gets both targets, NaN where nothing had points."""
+    curve per step. Every predictor gets both targets, NaN where nothing had points.
+    With ``ids`` (the trajectories of the curves' rows, in order) each predictor and
+    target also gets its trajectories' own horizon means (``per_trajectory``, None
+    where a trajectory had no value), listed beside them as ``trajectory_ids``: what a
+    paired comparison of two predictors needs (``intphys.metrics.paired``). Lists, so
+    ``dvc metrics show`` leaves them out."""
     for name in predictors:
         for target in ("extracted", "truth"):
-            per.setdefault(f"{name}/{target}", [np.full(horizon, np.nan)])
+            per.setdefault(f"{name}/{target}", [np.full(horizon, np.nan)] * max(1, len(ids or ())))
     summary: dict = {}
+    if ids is not None:
+        summary["trajectory_ids"] = list(ids)
     mean_curves = {}
     for key, cs in per.items():
         arr = np.stack(cs)  # (trajectories, steps since the start), NaN-padded
@@ -91,6 +99,11 @@ def summarise_curves(per: dict[str, list[np.ndarray]], predictors: tuple[str, ..
             "chamfer_last": float(np.mean(last)) if last else None,
             "steps_with_value": int(finite.sum()),
         }
+        if ids is not None:
+            if ids and len(arr) != len(ids):
+                raise ValueError(f"summarise_curves: {len(arr)} curves of {key} for {len(ids)} trajectories")
+            summary[name][target]["per_trajectory"] = [float(np.mean(row[f])) if f.any() else None
+                                                       for row, f in zip(arr, finite, strict=True)] if ids else []
     return summary, mean_curves
 
 

@@ -1,7 +1,7 @@
 """How sure a comparison of two predictors is, trajectory by trajectory.
 
 A rollout cell (scene x split) compares two horizon means over the same few test
-trajectories (8 to 16 at the default scale). Where the two are within a few per cent,
+trajectories (8 a split at the default scale). Where the two are within a few per cent,
 which one wins can turn on one trajectory; a paired comparison says so. For each
 trajectory both predictors rolled out, a and b are its horizon-mean Chamfer distances:
 the ratio of their means over the trajectories, how many trajectories a wins, and a
@@ -16,7 +16,8 @@ import math
 import numpy as np
 
 RESAMPLES = 10_000
-"""Bootstrap draws: the 2.5% and 97.5% quantiles move by about 0.001 of the ratio between seeds."""
+"""Bootstrap draws. Over 20 seeds the interval's ends moved by up to 0.003 (FluidCubeShake
+InD, a ratio near 1) and 0.04 (FluidPour InD, whose interval spans 0.25-1.85)."""
 
 
 def paired_values(ids_a: list[str], a: list[float | None], ids_b: list[str], b: list[float | None]
@@ -66,7 +67,6 @@ def paired_ratio_naive(a: np.ndarray, b: np.ndarray, resamples: int = RESAMPLES,
         den = sum(b[i] for i in r)
         if den > 0:
             ratios.append(sum(a[i] for i in r) / den)
-    ratios.sort()
     return {"ratio": sum(a) / sum(b), "low": float(np.quantile(ratios, 0.025)),
             "high": float(np.quantile(ratios, 0.975)), "wins": sum(x < y for x, y in zip(a, b, strict=True)),
             "trajectories": len(a)}  # fmt: skip

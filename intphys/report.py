@@ -51,6 +51,16 @@ def table1(perception: dict[str, dict], baselines: dict[str, dict]) -> dict:
     return out
 
 
+def nerfdy_rollout(baselines: dict[str, dict], scene: str, split: str) -> dict:
+    """NeRF-dy's rollout summary of a scene's split in the baselines' metrics ({} when absent)."""
+    return baselines[scene].get("nerfdy", {}).get(split, {}).get("rollout", {})
+
+
+def by_width(wide: dict) -> list[tuple[str, dict]]:
+    """The wider pusher's runs ("w1", "w2", "w5", ...) in order of their width factor."""
+    return sorted(wide.items(), key=lambda kv: float(kv[0][1:]))
+
+
 def rollout_table(dynamics: dict[str, dict], baselines: dict[str, dict]) -> dict:
     """{scene: {split: {predictor: {truth, extracted, steps}}}}: horizon-mean Chamfer of
     ours, NeRF-dy and the trivial predictors, and how many steps had a value (a rollout
@@ -58,7 +68,7 @@ def rollout_table(dynamics: dict[str, dict], baselines: dict[str, dict]) -> dict
     out: dict = {}
     for scene in SCENES:
         for split in SPLITS:
-            d, b = dynamics[scene].get(split, {}), baselines[scene].get("nerfdy", {}).get(split, {}).get("rollout", {})
+            d, b = dynamics[scene].get(split, {}), nerfdy_rollout(baselines, scene, split)
             cell = {}
             for name, src, key in (("ours", d, "model"), ("nerfdy", b, "nerfdy"), ("static", d, "static"),
                                    ("follow_shape", d, "follow_shape")):  # fmt: skip
@@ -123,8 +133,7 @@ def paired_table(dynamics: dict[str, dict], baselines: dict[str, dict], ablation
     out: dict = {"rollout": {}}
     for scene in SCENES:
         for split in SPLITS:
-            d = dynamics[scene].get(split, {})
-            b = baselines[scene].get("nerfdy", {}).get(split, {}).get("rollout", {})
+            d, b = dynamics[scene].get(split, {}), nerfdy_rollout(baselines, scene, split)
             out["rollout"][f"{scene}/{split}"] = {
                 "static": compare(d, "model", d, "static"),
                 "follow_shape": compare(d, "model", d, "follow_shape"),
@@ -135,7 +144,7 @@ def paired_table(dynamics: dict[str, dict], baselines: dict[str, dict], ablation
                                           "model") for split in SPLITS}  # fmt: skip
     if wide is not None:
         out["wide_pusher"] = {w: {k: compare(v, "model", v, k) for k in ("static", "follow_shape")}
-                              for w, v in sorted(wide.items(), key=lambda kv: float(kv[0][1:]))}  # fmt: skip
+                              for w, v in by_width(wide)}  # fmt: skip
     return out
 
 
@@ -161,7 +170,7 @@ def wide_table(wide: dict) -> dict:
     return {
         w: {"width": v.get("pusher_width"), **{k: _get(v, k, "truth", "chamfer_mean")
                                                for k in ("model", "static", "follow_shape")}}  # fmt: skip
-        for w, v in sorted(wide.items(), key=lambda kv: float(kv[0][1:]))
+        for w, v in by_width(wide)
     }
 
 

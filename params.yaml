@@ -189,11 +189,13 @@ perception:
   label_loss_weight: 0.05
   foreground_fraction: 0.5
   val_frame_stride: 10
-  sizes:                            # Adam as the paper (1e-4 at paper scale); x0.2 after 3 stalled checks
+  sizes:                            # Adam as the paper (1e-4 at paper scale); x0.2 after 3 stalled checks;
+                                    # compute_dtype auto: bfloat16 where the device multiplies it in hardware
+                                    # (AMX, AVX-512 BF16, a GPU), float32 elsewhere (emulated bfloat16: 12x slower)
     tiny: {width: 32, blocks: 2, combine_block: 1, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 5.0e-4,
            val_every: 25, checkpoint_every: 50, eval_frames_per_trajectory: 1, compute_dtype: float32}
     default: {width: 96, blocks: 4, combine_block: 2, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, fine_samples_per_ray: 0, learning_rate: 5.0e-4,
-              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: bfloat16}
+              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: auto}
     paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, fine_samples_per_ray: 64, learning_rate: 1.0e-4,
             val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10, compute_dtype: float32}
 
@@ -262,9 +264,9 @@ dynamics:
     FluidCubeShake: {tiny: 4, default: 4, paper: 1}          #   by its validation rollouts of 1, 2, 4; FluidCube-
     GranularPush: {tiny: 4, default: 2, paper: 1}            #   Shake's kept at 4 against its validation: README)
   rollout_dtype:                    # precision of the rollouts' products (bfloat16: steps 1.1-3x faster where
-    FluidPour: {tiny: float32, default: float32, paper: float32}          #   the CPU has AMX, the same Chamfer to
-    FluidCubeShake: {tiny: bfloat16, default: bfloat16, paper: float32}   #   3 digits, README); training float32
-    GranularPush: {tiny: bfloat16, default: bfloat16, paper: float32}
+    FluidPour: {tiny: float32, default: float32, paper: float32}  #   the CPU has AMX, the same Chamfer to 3 digits,
+    FluidCubeShake: {tiny: auto, default: auto, paper: float32}   #   README; auto: as perception's compute_dtype,
+    GranularPush: {tiny: auto, default: auto, paper: float32}     #   for dynamics.device); training float32
   domain_clamp: true                # rollouts keep object points inside the simulation box (the table top and
                                     #   walls); rollouts only, training unchanged (README)
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);

@@ -25,10 +25,14 @@ def setup_logging() -> None:
 def load_or_exit(path: str | Path) -> Params:
     """Load params; on a bad file log the error and exit 2 before any work."""
     try:
-        return load_params(path)
+        p = load_params(path)
     except ConfigError as e:
         log.error("%s", e)
         raise SystemExit(2) from None
+    for r in p.resolved:  # a precision this machine chose: the stage's numbers depend on it
+        if p.scale in r.split(":")[0].split("."):
+            log.info("%s (auto)", r)
+    return p
 
 
 def interrupt_on_sigterm() -> None:

@@ -14,6 +14,7 @@ import difflib
 import math
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
@@ -416,6 +417,9 @@ class PreviewParams:
 
 
 ScaleName = Literal["tiny", "default", "paper"]
+ComputeDType = Literal["float32", "bfloat16", "auto"]
+"""``auto``: bfloat16 where the device that runs the model multiplies bfloat16 in hardware
+(``intphys.runtime.native_bfloat16``), float32 elsewhere; resolved by ``load_params``."""
 
 
 @dataclass(frozen=True)
@@ -480,10 +484,10 @@ class PerceptionSizeParams:
     checkpoint_every: int
     eval_frames_per_trajectory: int
     """Frames per test trajectory whose held-out views are rendered for the metrics."""
-    compute_dtype: Literal["float32", "bfloat16"]
+    compute_dtype: ComputeDType
     """Precision of the encoder's convolutions and the MLP's products and activations, in
     training and everywhere the model runs after (weights, compositing and losses stay
-    float32)."""
+    float32); ``auto`` as ``ComputeDType`` says, for ``perception.device``."""
 
     def _validate(self, key: str) -> None:
         for name in ("width", "blocks", "steps", "batch_frames", "rays_per_frame", "samples_per_ray",
@@ -718,9 +722,10 @@ class DynamicsParams:
     frame_average: dict[SceneName, dict[ScaleName, int]]
     """Turns about the vertical axis each rollout step is averaged over (1: none; 4: the
     step is equivariant to quarter turns). Rollouts only: training is unchanged."""
-    rollout_dtype: dict[SceneName, dict[ScaleName, Literal["float32", "bfloat16"]]]
+    rollout_dtype: dict[SceneName, dict[ScaleName, ComputeDType]]
     """The precision of the rollouts' per-edge and node products (bfloat16: 2.5-3x faster
-    steps on CPUs with AMX, README); training and its validation always run float32."""
+    steps on CPUs with AMX, README; ``auto`` as ``ComputeDType`` says, for
+    ``dynamics.device``); training and its validation always run float32."""
     domain_clamp: bool
     """Rollouts keep the object points inside the simulation box (``scenes.<Scene>.domain_min``
     / ``domain_max``: the table top and walls the simulator holds its particles in), as
@@ -872,6 +877,8 @@ class Params:
     baselines: BaselinesParams
     evaluate: EvaluateParams
     source: str = field(default="params.yaml", compare=False)
+    resolved: tuple[str, ...] = field(default=(), compare=False)
+    """The dotted keys whose ``auto`` precision ``load_params`` resolved, each with its value."""
 
     @property
     def scale_params(self) -> ScaleParams:
@@ -1105,7 +1112,7 @@ def _build(cls: type, data: Any, key: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name != "source"}
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in ("source", "resolved")}
     for k in data:
         if k not in fields:
             dotted = f"{key}.{k}" if key else str(k)
@@ -1145,4 +1152,41 @@ def load_params(path: str | Path = "params.yaml") -> Params:
         params = _build(Params, data, "")
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    return dataclasses.replace(params, source=str(path))
+    return resolve_auto_dtypes(dataclasses.replace(params, source=str(path)))
+
+
+def resolve_auto_dtypes(p: Params, native: Callable[[str], bool] | None = None) -> Params:
+    """``p`` with every ``auto`` precision replaced by bfloat16 or float32, as ``native``
+    (default ``intphys.runtime.native_bfloat16``) says of the device of its section, and
+    each replaced key named in ``resolved``. Resolved once, here, so that every stage on a
+    machine (training, extraction, the baselines, the report) sees the same precision, and
+    a checkpoint records the one it was trained in."""
+    from intphys.runtime import native_bfloat16, torch_device
+
+    native = native or native_bfloat16
+    cache: dict[str, str] = {}
+
+    def pick(device_setting: str) -> str:
+        device = torch_device(device_setting)
+        if device not in cache:
+            cache[device] = "bfloat16" if native(device) else "float32"
+        return cache[device]
+
+    resolved = []
+    sizes = dict(p.perception.sizes)
+    for scale, size in sizes.items():
+        if size.compute_dtype == "auto":
+            sizes[scale] = dataclasses.replace(size, compute_dtype=pick(p.perception.device))
+            resolved.append(f"perception.sizes.{scale}.compute_dtype: {sizes[scale].compute_dtype}")
+    table = {scene: dict(row) for scene, row in p.dynamics.rollout_dtype.items()}
+    for scene, row in table.items():
+        for scale, value in row.items():
+            if value == "auto":
+                row[scale] = pick(p.dynamics.device)
+                resolved.append(f"dynamics.rollout_dtype.{scene}.{scale}: {row[scale]}")
+    if not resolved:
+        return p
+    return dataclasses.replace(
+        p, perception=dataclasses.replace(p.perception, sizes=sizes),
+        dynamics=dataclasses.replace(p.dynamics, rollout_dtype=table), resolved=tuple(resolved),
+    )  # fmt: skip

@@ -267,6 +267,14 @@ def paired_text(paired: dict) -> list[str]:
     return L
 
 
+def auto_note(p: Params, key: str) -> str:
+    """``: auto, as resolved here`` where ``load_params`` resolved from ``auto`` a key of
+    this scale starting with ``key``; else nothing."""
+    keys = [r.split(":")[0] for r in p.resolved]
+    resolved = any(k.startswith(key) and p.scale in k.split(".") for k in keys)
+    return ": `auto`, resolved on this machine (`intphys.runtime.native_bfloat16`)" if resolved else ""
+
+
 def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: dict,
                   baseline_train: dict, figures: list[str], paired: dict | None = None) -> str:  # fmt: skip
     """reports/results.md: the tables from the metrics, the figures, the claims."""
@@ -287,7 +295,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         "",
         f"- Perception (ours): {size.steps} steps of {size.batch_frames} frames x {size.rays_per_frame} rays x "
         f"{size.samples_per_ray} samples, width {size.width}, {size.blocks} blocks, in {size.compute_dtype} "
-        f"(`perception.sizes.{p.scale}.compute_dtype`).",
+        f"(`perception.sizes.{p.scale}.compute_dtype`{auto_note(p, f'perception.sizes.{p.scale}.compute_dtype')}).",
         f"- Baselines: the same {bsize.steps} representation steps of {bsize.batch_frames} frames (NeRF-dy: "
         f"{bsize.rays_per_frame} rays x {bsize.samples_per_ray} samples per frame, width {bsize.nerf_width}, "
         f"{bsize.nerf_blocks} blocks; the AE decodes whole target views), then {bsize.dynamics_steps} steps of the "
@@ -301,9 +309,9 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
         f"{averaged or 'on no scene'}; each object point moved with its nearest shape point and corrected by the "
         f"network on {based or 'no scene'} (`dynamics.base_motion`); rollout products in bfloat16 on "
-        f"{low or 'no scene'} (`dynamics.rollout_dtype`; training in float32); rollout points "
-        f"{'held inside' if p.dynamics.domain_clamp else 'not held inside'} the simulation box "
-        f"(`dynamics.domain_clamp`).",
+        f"{low or 'no scene'} (`dynamics.rollout_dtype`{auto_note(p, 'dynamics.rollout_dtype.')}; training in "
+        f"float32); rollout points {'held inside' if p.dynamics.domain_clamp else 'not held inside'} the "
+        f"simulation box (`dynamics.domain_clamp`).",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

@@ -38,3 +38,41 @@ def tune_allocator(mmap: bool = True) -> bool:
     trim = TRIM_THRESHOLD if mmap else TRIM_THRESHOLD_NO_MMAP
     ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, trim))
     return ok and (mmap or bool(mallopt(_M_MMAP_MAX, 0)))
+
+
+def torch_device(setting: str) -> str:
+    """A stage's torch device for its ``device`` param: ``cuda`` when asked for, or when
+    ``auto`` and torch sees a CUDA device; else ``cpu``."""
+    import torch
+
+    return "cuda" if setting == "cuda" or (setting == "auto" and torch.cuda.is_available()) else "cpu"
+
+
+def native_bfloat16(device: str = "cpu") -> bool:
+    """Whether ``device`` (``cpu`` or ``cuda``) multiplies bfloat16 in hardware: a CUDA
+    GPU that supports it, or a CPU with AMX or AVX-512 BF16 (x86) or the BF16 extension
+    (Arm). Elsewhere torch emulates bfloat16 products, far slower than float32: on an
+    AVX2-only CPU a (4096 x 512) @ (512 x 512) product ran at 1.3 GFLOP/s against 128.5 in
+    float32, and a perception training step took 6.07 s against 0.52 s (README)."""
+    import torch
+
+    if device == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):  # torch's own, where it has them
+        f = getattr(torch.cpu, probe, None)
+        if f is not None and f():
+            return True
+    return bool(_cpu_flags() & {"amx_bf16", "avx512_bf16", "bf16"})  # x86 flags, Arm features
+
+
+def _cpu_flags() -> set[str]:
+    """The CPU's feature flags as Linux lists them (empty elsewhere)."""
+    try:
+        text = open("/proc/cpuinfo").read()  # noqa: SIM115 (a one-shot read)
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            return set(value.split())
+    return set()

@@ -512,7 +512,7 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
         (
             "dynamics.rollout_dtype.GranularPush.default",
             "float16",
-            "dynamics.rollout_dtype.GranularPush.default: expected one of 'float32', 'bfloat16', got 'float16'",
+            "dynamics.rollout_dtype.GranularPush.default: expected one of 'float32', 'bfloat16', 'auto', got 'float16'",
         ),
         (
             "dynamics.base_motion.FluidCubeShake.default",
@@ -792,3 +792,50 @@ def test_successful_load_writes_nothing(tmp_path, monkeypatch):
     load_params("params.yaml")
     load_params(path)
     assert snapshot(tmp_path) == before
+
+
+# --- auto precisions: resolved once, by the device --------------------------------------
+def _raw_params(path: Path = REPO_PARAMS) -> Params:
+    from intphys.config import _build, read_yaml
+
+    return _build(Params, read_yaml(path), "")
+
+
+@pytest.mark.parametrize("native, dtype", [(True, "bfloat16"), (False, "float32")])
+def test_auto_precisions_resolve_by_the_device_and_are_named(native, dtype):
+    from intphys.config import resolve_auto_dtypes
+
+    raw = _raw_params()
+    assert raw.perception.sizes["default"].compute_dtype == "auto"  # the shipped default
+    asked = []
+    p = resolve_auto_dtypes(raw, native=lambda device: asked.append(device) or native)
+    assert asked and set(asked) <= {"cpu", "cuda"}  # once per device, not per key
+    assert len(asked) == len(set(asked))
+    assert p.perception.sizes["default"].compute_dtype == dtype
+    assert p.perception.sizes["tiny"].compute_dtype == "float32"  # explicit values stay
+    assert p.perception.sizes["paper"].compute_dtype == "float32"
+    for scene in ("FluidCubeShake", "GranularPush"):
+        assert p.dynamics.rollout_dtype[scene]["default"] == dtype
+        assert p.dynamics.rollout_dtype[scene]["paper"] == "float32"
+    assert p.dynamics.rollout_dtype["FluidPour"]["default"] == "float32"
+    assert f"perception.sizes.default.compute_dtype: {dtype}" in p.resolved
+    assert f"dynamics.rollout_dtype.GranularPush.default: {dtype}" in p.resolved
+    assert not any("FluidPour" in r or ".paper" in r for r in p.resolved)
+    # nothing else moves: with every auto written out as resolved, the same params
+    explicit = dataclasses.replace(
+        raw, perception=dataclasses.replace(raw.perception, sizes=p.perception.sizes),
+        dynamics=dataclasses.replace(raw.dynamics, rollout_dtype=p.dynamics.rollout_dtype),
+    )  # fmt: skip
+    assert explicit == p
+    assert resolve_auto_dtypes(explicit, native=lambda d: pytest.fail("asked with nothing to resolve")) is explicit
+
+
+def test_load_params_resolves_auto_with_this_machines_probe(monkeypatch):
+    import intphys.runtime as runtime
+
+    monkeypatch.setattr(runtime, "native_bfloat16", lambda device="cpu": True)
+    assert load_params(REPO_PARAMS).perception.sizes["default"].compute_dtype == "bfloat16"
+    monkeypatch.setattr(runtime, "native_bfloat16", lambda device="cpu": False)
+    p = load_params(REPO_PARAMS)
+    assert p.perception.sizes["default"].compute_dtype == "float32"
+    assert p.dynamics.rollout_dtype["GranularPush"]["default"] == "float32"

@@ -182,3 +182,27 @@ def test_the_report_says_how_sure_each_rollout_comparison_is():
         in md  # fmt: skip
     # ... and the claim says the interval does not
     assert "its 95% interval lies below 1 in 5 of 6 cells (not in FluidCubeShake/ind)" in md
+
+
+def test_the_report_names_a_precision_this_machine_resolved_from_auto():
+    import dataclasses
+
+    from intphys.config import Params as P
+    from intphys.config import _build, read_yaml, resolve_auto_dtypes
+    from intphys.report import render_report
+
+    from .conftest import REPO
+
+    raw = dataclasses.replace(_build(P, read_yaml(REPO / "params.yaml"), ""), scale="default")
+    perception, baselines, dynamics = _hand_made()
+    t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
+    for native, dtype in ((True, "bfloat16"), (False, "float32")):
+        p = resolve_auto_dtypes(raw, native=lambda d, n=native: n)
+        md = render_report(p, t1, roll, None, None, claims(t1, roll, None, None), {}, [])
+        assert f"in {dtype} (`perception.sizes.default.compute_dtype`: `auto`, resolved on this machine" in md
+        assert "(`dynamics.rollout_dtype`: `auto`, resolved on this machine" in md
+    # explicit values: no note
+    explicit = resolve_auto_dtypes(raw, native=lambda d: False)
+    explicit = dataclasses.replace(explicit, resolved=())
+    md = render_report(explicit, t1, roll, None, None, claims(t1, roll, None, None), {}, [])
+    assert "resolved on this machine" not in md and "in float32 (`perception.sizes.default.compute_dtype`)." in md

@@ -45,3 +45,24 @@ def test_no_mmap_keeps_blocks_above_32_mib():
     mapped, kept = refault(True), refault(False)
     assert mapped > 16_000 * 0.9  # every 4 KiB page of a fresh mapping faults once
     assert kept < mapped / 10
+
+
+def test_native_bfloat16_is_a_bool_per_device_and_follows_the_cpu_flags(monkeypatch):
+    import torch
+
+    from intphys import runtime
+
+    assert isinstance(runtime.native_bfloat16("cpu"), bool)
+    if not torch.cuda.is_available():
+        assert runtime.native_bfloat16("cuda") is False
+    # without torch's probes, the flags Linux lists decide
+    for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
+        monkeypatch.setattr(torch.cpu, probe, lambda: False, raising=False)
+    monkeypatch.setattr(runtime, "_cpu_flags", lambda: {"avx2", "fma"})
+    assert runtime.native_bfloat16("cpu") is False
+    for flags in ({"avx2", "amx_bf16"}, {"avx512f", "avx512_bf16"}, {"asimd", "bf16"}):
+        monkeypatch.setattr(runtime, "_cpu_flags", lambda f=flags: f)
+        assert runtime.native_bfloat16("cpu") is True
+    assert runtime.torch_device("cpu") == "cpu"
+    assert runtime.torch_device("cuda") == "cuda"
+    assert runtime.torch_device("auto") == ("cuda" if torch.cuda.is_available() else "cpu")

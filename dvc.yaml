@@ -12,6 +12,7 @@ stages:
         --out data/sim/${item}.zarr --metrics metrics/simulate/${item}.json
       deps:
         - stages/simulate.py
+        - intphys/runtime.py
         - intphys/__init__.py
         - intphys/cli.py
         - intphys/config.py
@@ -39,6 +40,7 @@ stages:
         --out data/render/${item}.zarr --metrics metrics/render/${item}.json --plots plots/render/${item}
       deps:
         - stages/render.py
+        - intphys/runtime.py
         - intphys/__init__.py
         - intphys/cli.py
         - intphys/config.py
@@ -107,6 +109,7 @@ stages:
         --metrics metrics/points/${item}.json --plots plots/points/${item}
       deps:
         - stages/extract_points.py
+        - intphys/runtime.py
         - intphys/__init__.py
         - intphys/cli.py
         - intphys/config.py
@@ -287,6 +290,7 @@ stages:
         --plots plots/baselines/${item} --live dvclive/baselines/${item}
       deps:
         - stages/train_baselines.py
+        - intphys/runtime.py
         - intphys/__init__.py
         - intphys/cli.py
         - intphys/config.py
@@ -336,6 +340,7 @@ stages:
       --metrics metrics/evaluate.json
     deps:
       - stages/evaluate.py
+      - intphys/runtime.py
       - intphys/__init__.py
       - intphys/cli.py
       - intphys/config.py

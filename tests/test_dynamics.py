@@ -291,6 +291,8 @@ def test_linear_relu_against_the_naive_layer_with_and_without_the_fused_product(
         monkeypatch.setattr(model_module, "_FUSED_LINEAR", None)
     elif model_module._FUSED_LINEAR is None:
         pytest.skip("this torch build has no fused oneDNN linear")
+    elif not model_module._cpu_bfloat16():
+        pytest.skip("this CPU has no bfloat16 units, which the fused bfloat16 linear needs")
     torch.manual_seed(0)
     x, w, b = torch.randn(300, 40), torch.randn(24, 40) / 6, torch.randn(24)
     torch.testing.assert_close(linear_relu(x, w, b), linear_relu_naive(x, w, b))
@@ -661,3 +663,14 @@ def test_top_eigenvector_gradient_matches_finite_differences():
         return (v * torch.sign(v[0])) @ torch.arange(1.0, 5.0, dtype=torch.float64)
 
     assert torch.autograd.gradcheck(f, (n,))
+
+
+def test_linear_relu_takes_the_plain_product_where_the_cpu_has_no_bfloat16_units(monkeypatch):
+    calls = []
+    monkeypatch.setattr(model_module, "_cpu_bfloat16", lambda: False)
+    monkeypatch.setattr(model_module, "_FUSED_LINEAR", lambda *a: calls.append(a))
+    torch.manual_seed(0)
+    x, w, b = torch.randn(300, 40), torch.randn(24, 40) / 6, torch.randn(24)
+    low = linear_relu(x.bfloat16(), w.bfloat16(), b.bfloat16())
+    assert not calls and low.dtype == torch.bfloat16
+    torch.testing.assert_close(low.float(), linear_relu_naive(x, w, b), atol=0.05, rtol=0.02)

@@ -18,6 +18,7 @@ concatenations, the reference the tests hold ``forward`` to.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import torch
@@ -25,6 +26,7 @@ from torch import nn
 
 from intphys.dynamics.graph import CLASSES, EDGE_TYPES, SHAPE_CLASS, Graph
 from intphys.perception.model import relu_
+from intphys.runtime import native_bfloat16
 
 
 class Normaliser(nn.Module):
@@ -91,9 +93,16 @@ def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> to
     """relu(x W^T + b) without autograd; in bfloat16 on the CPU by oneDNN's product with
     the ReLU fused into it (1.6x faster than the product and a separate pass over the
     result here), where this torch build has it."""
-    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _FUSED_LINEAR is not None:
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu" and _FUSED_LINEAR is not None and _cpu_bfloat16():
         return _FUSED_LINEAR(x, weight, bias, "relu", [None], "")
     return relu_(torch.addmm(bias, x, weight.T))
+
+
+@functools.cache
+def _cpu_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 units, which oneDNN's fused bfloat16 linear needs: on
+    an AVX2-only CPU it cannot build the primitive at all, and raises."""
+    return native_bfloat16("cpu")
 
 
 def linear_relu_naive(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

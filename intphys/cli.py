@@ -29,9 +29,8 @@ def load_or_exit(path: str | Path) -> Params:
     except ConfigError as e:
         log.error("%s", e)
         raise SystemExit(2) from None
-    for r in p.resolved:  # a precision this machine chose: the stage's numbers depend on it
-        if p.scale in r.split(":")[0].split("."):
-            log.info("%s (auto)", r)
+    for r in p.resolved_here():  # a precision this machine chose: the stage's numbers depend on it
+        log.info("%s (auto)", r)
     return p
 
 

@@ -884,6 +884,10 @@ class Params:
     def scale_params(self) -> ScaleParams:
         return self.scales[self.scale]
 
+    def resolved_here(self) -> list[str]:
+        """The entries of ``resolved`` for this scale: the precisions the stages run with."""
+        return [r for r in self.resolved if self.scale in r.split(":")[0].split(".")]
+
     def _validate(self, key: str) -> None:
         if self.scale not in self.scales:
             raise ConfigError(f"scale: {self.scale!r} has no entry under scales ({', '.join(self.scales)})")

@@ -270,8 +270,7 @@ def paired_text(paired: dict) -> list[str]:
 def auto_note(p: Params, key: str) -> str:
     """``: auto, as resolved here`` where ``load_params`` resolved from ``auto`` a key of
     this scale starting with ``key``; else nothing."""
-    keys = [r.split(":")[0] for r in p.resolved]
-    resolved = any(k.startswith(key) and p.scale in k.split(".") for k in keys)
+    resolved = any(r.startswith(key) for r in p.resolved_here())
     return ": `auto`, resolved on this machine (`intphys.runtime.native_bfloat16`)" if resolved else ""
 
 

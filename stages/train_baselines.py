@@ -33,6 +33,7 @@ from intphys.perception.train import TrainingError  # noqa: E402
 from intphys.points.run import extract_settings  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
+from intphys.runtime import torch_device  # noqa: E402
 
 log = logging.getLogger("train_baselines")
 
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     if bp.device == "cuda" and not torch.cuda.is_available():
         log.error("baselines.device: cuda, but torch sees no CUDA device")
         raise SystemExit(2)
-    device = "cuda" if bp.device == "cuda" or (bp.device == "auto" and torch.cuda.is_available()) else "cpu"
+    device = torch_device(bp.device)
     torch.set_num_threads(bp.threads)
     interrupt_on_sigterm()
 

@@ -28,7 +28,7 @@ from intphys.io.stores import atomic_store, store_digest  # noqa: E402
 from intphys.perception.live import TrainingLog  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
-from intphys.runtime import tune_allocator  # noqa: E402
+from intphys.runtime import torch_device, tune_allocator  # noqa: E402
 
 log = logging.getLogger("train_dynamics")
 
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> None:
     if dp.device == "cuda" and not torch.cuda.is_available():
         log.error("dynamics.device: cuda, but torch sees no CUDA device")
         raise SystemExit(2)
-    device = "cuda" if dp.device == "cuda" or (dp.device == "auto" and torch.cuda.is_available()) else "cpu"
+    device = torch_device(dp.device)
     torch.set_num_threads(dp.threads)
     tune_allocator()  # the per-edge tensors' page faults (intphys/runtime.py)
     k = dp.sizes[p.scale].val_trajectories_per_setting

@@ -25,7 +25,7 @@ from intphys.perception.evaluate import eval_refs, evaluate_split, mean_images, 
 from intphys.perception.live import TrainingLog  # noqa: E402
 from intphys.perception.train import Trainer, TrainingError  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
-from intphys.runtime import tune_allocator  # noqa: E402
+from intphys.runtime import torch_device, tune_allocator  # noqa: E402
 
 log = logging.getLogger("train_perception")
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     if pp.device == "cuda" and not torch.cuda.is_available():
         log.error("perception.device: cuda, but torch sees no CUDA device")
         raise SystemExit(2)
-    device = "cuda" if pp.device == "cuda" or (pp.device == "auto" and torch.cuda.is_available()) else "cpu"
+    device = torch_device(pp.device)
     log.info("%s: training on %s", args.scene, device)
     torch.set_num_threads(pp.threads)
     tune_allocator(mmap=False)  # the activations' page faults (intphys/runtime.py); results unchanged

@@ -2,21 +2,25 @@
 rigid constraint included) for graphs of 300 and 700 object nodes with about 25
 neighbours each, at the default model size (150 hidden, L from params), no autograd,
 beside the floor that the per-edge products alone set on this machine (2 + L products of
-(E, 150) by (150, 150), at the best rate of that product measured in the same run),
+(E, 152) by (152, 152), the padded width the network runs at, at the best rate of that
+product measured in the same run),
 with the allocator tuned as the dynamics stages tune it (``--default-allocator``: glibc's
 defaults, to measure what the tuning is worth).
 
 With ``--train``, also a training step on the same graphs (forward, backward of a squared
 sum of the prediction, Adam), which the stages' wall time is mostly made of. With
 ``--turns K``, also the network averaged over K turns about the vertical axis, as the
-rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--bfloat16``,
+rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--pad-compare``,
+the network step and a training step (forward, backward, Adam) with the hidden width
+padded to a multiple of 8 (``PAD_MULTIPLE``, as the stages run) against unpadded, in
+alternating rounds of one run. With ``--bfloat16``,
 also the steps with their products in bfloat16 (``dynamics.rollout_dtype``), each beside
 the float32 step in the same run, with the bfloat16 step's difference from the float32
 one, relative to the size of one plain float32 step (the predictor's last layer drawn at
 random: it starts at zero).
 
     python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train] [--turns 4]
-                                        [--bfloat16]
+                                        [--bfloat16] [--pad-compare]
 """
 
 from __future__ import annotations
@@ -36,8 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from intphys.config import load_params  # noqa: E402
+from intphys.dynamics import model as model_module  # noqa: E402
 from intphys.dynamics.graph import build_graph  # noqa: E402
-from intphys.dynamics.model import DynamicsNet  # noqa: E402
+from intphys.dynamics.model import DynamicsNet, padded_width  # noqa: E402
 from intphys.labels import CUBE0, FLUID  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
 
@@ -58,6 +63,7 @@ def scene(nodes: int, neighbours: float, radius: float, history: int, rng: np.ra
 
 def edge_products(edges: int, hidden: int, steps: int, repeats: int = 10) -> float:
     """Seconds for Q_e's two last layers and P_e's g^{l-1} term: what no split removes."""
+    hidden = padded_width(hidden)
     x, w, out = torch.randn(edges, hidden), torch.randn(hidden, hidden), torch.empty(edges, hidden)
     best = float("inf")
     for _ in range(repeats):
@@ -94,6 +100,36 @@ def step_ms(step, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
+def pad_compare(model: DynamicsNet, g, rounds: int) -> tuple[dict, dict]:
+    """Median seconds of the network step and of a training step, keyed by PAD_MULTIPLE
+    (1: unpadded; the module's own), measured in alternating rounds."""
+    pads = (1, model_module.PAD_MULTIPLE)
+    m = copy.deepcopy(model)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    opt = torch.optim.Adam(m.parameters(), 1e-4)
+    net, train = {p: [] for p in pads}, {p: [] for p in pads}
+    try:
+        for r in range(rounds + 2):
+            for p in pads:
+                model_module.PAD_MULTIPLE = p
+                with torch.no_grad():
+                    m.eval()(g)  # builds the kept padded weights, as a rollout's first step
+                    t0 = time.perf_counter()
+                    m(g)
+                    t1 = time.perf_counter()
+                m.train()
+                opt.zero_grad()
+                m(g).square().sum().backward()
+                opt.step()
+                t2 = time.perf_counter()
+                if r >= 2:  # warm-up
+                    net[p].append(t1 - t0)
+                    train[p].append(t2 - t1)
+    finally:
+        model_module.PAD_MULTIPLE = pads[1]
+    return ({p: statistics.median(v) for p, v in net.items()}, {p: statistics.median(v) for p, v in train.items()})
+
+
 def random_last(model: DynamicsNet) -> DynamicsNet:
     """A copy whose predictor's last layer is drawn at random (it starts at zero)."""
     m = copy.deepcopy(model)
@@ -110,6 +146,7 @@ def main() -> None:
     ap.add_argument("--train", action="store_true", help="also time a training step on the same graphs")
     ap.add_argument("--turns", type=int, default=1, help="also time the network averaged over this many turns")
     ap.add_argument("--bfloat16", action="store_true", help="also time the steps with bfloat16 products")
+    ap.add_argument("--pad-compare", action="store_true", help="also time the padded width against unpadded")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
@@ -162,6 +199,12 @@ def main() -> None:
                 line += (f", bfloat16 {ms[torch.bfloat16]:.1f} ms ({ms[torch.float32] / ms[torch.bfloat16]:.2f}x; "
                          f"difference {diff:.2%} of a float32 step) | <= {target:.0f} ms")
             print(line)
+        if args.pad_compare:
+            net, train = pad_compare(model, g, args.repeats)
+            one, pad = 1, model_module.PAD_MULTIPLE
+            print(f"{nodes} nodes: hidden {d.hidden} unpadded -> padded to {padded_width(d.hidden)}: network "
+                  f"{1e3 * net[one]:.1f} -> {1e3 * net[pad]:.1f} ms ({net[one] / net[pad]:.2f}x), training step "
+                  f"{1e3 * train[one]:.1f} -> {1e3 * train[pad]:.1f} ms ({train[one] / train[pad]:.2f}x)")
         if args.train:
             print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
 

@@ -86,9 +86,9 @@ def toy_episode(frames: int = 8, seed: int = 0, cube: bool = True, resample: boo
     return Episode("000000", "Env1", "train", out, shapes)
 
 
-def net(seed: int = 0, history: int = 2) -> DynamicsNet:
+def net(seed: int = 0, history: int = 2, hidden: int = 32) -> DynamicsNet:
     torch.manual_seed(seed)
-    return DynamicsNet(history=history, hidden=32, steps=2, displacement_scale=0.03, radius=0.35)
+    return DynamicsNet(history=history, hidden=hidden, steps=2, displacement_scale=0.03, radius=0.35)
 
 
 def graph_of(ep: Episode, t: int, pts: np.ndarray | None = None, shift=(0.0, 0.0, 0.0)):
@@ -122,6 +122,9 @@ def test_graph_holds_only_the_shape_points_in_reach_and_shapes_only_send():
     d = np.linalg.norm(shapes[:, None] - ep.frames[3][0][None], axis=-1).min(1)
     assert (d <= 0.35 + 1e-6).all()
     assert (g.cls[g.receivers] != SHAPE_CLASS).all() and (g.cls[g.senders] == SHAPE_CLASS).any()
+    assert bool((g.receivers[1:] >= g.receivers[:-1]).all())  # sorted by receiver, for the segment sums
+    batch, _ = batch_graphs([g, graph_of(ep, 4)])
+    assert model_module.segment_offsets(batch.receivers, batch.nodes) is not None  # and kept so when batched
 
 
 def test_batched_graphs_predict_what_each_graph_predicts_alone():
@@ -161,6 +164,16 @@ def test_aggregate_equals_naive():
     torch.testing.assert_close(aggregate(m, r, 10), aggregate_naive(m, r, 10))
 
 
+def test_segment_sums_of_sorted_edges_equal_aggregate_bit_for_bit():
+    m, r = torch.randn(50, 4), torch.randint(0, 9, (50,))  # node 9 (and any other not drawn) gets no message
+    assert model_module.segment_offsets(r, 10) is None or bool((r[1:] >= r[:-1]).all())  # unsorted: None
+    assert model_module.segment_offsets(torch.tensor([0, 2, 1]), 3) is None
+    order = torch.argsort(r, stable=True)
+    offsets = model_module.segment_offsets(r[order], 10)
+    assert torch.equal(model_module.aggregate_sorted(m[order], offsets), aggregate(m[order], r[order], 10))
+    torch.testing.assert_close(model_module.aggregate_sorted(m[order], offsets), aggregate_naive(m, r, 10))
+
+
 def test_forward_equals_algorithm_1_written_out_values_and_gradients():
     m = net(3)
     torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # else an untrained model predicts zeros
@@ -175,6 +188,43 @@ def test_forward_equals_algorithm_1_written_out_values_and_gradients():
     grads = [torch.autograd.grad(out.square().sum(), [pos, *m.parameters()]) for out in (fast, naive)]
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_pad_linear_gives_the_layer_itself_and_zero_channels():
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(5 + 6, 6)
+    a, b = torch.randn(4, 5), torch.randn(4, 6)
+    w, bias = model_module.pad_linear(layer.weight, layer.bias, 8, [(5, 5), (6, 8)])
+    assert w.shape == (8, 13) and bias.shape == (8,)
+    out = torch.nn.functional.linear(torch.cat([a, torch.nn.functional.pad(b, (0, 2))], 1), w, bias)
+    torch.testing.assert_close(out[:, :6], layer(torch.cat([a, b], 1)))
+    assert torch.equal(out[:, 6:], torch.zeros(4, 2))
+    assert model_module.pad_linear(layer.weight, layer.bias, 6, [(11, 11)])[0] is layer.weight  # nothing to pad
+
+
+def test_a_padded_width_is_the_same_network_values_and_gradients():
+    """hidden 30 runs 32 wide (``PAD_MULTIPLE``): the same outputs and parameter gradients
+    as Algorithm 1 written out at 30, and the gradients reach the 30-wide parameters."""
+    assert model_module.padded_width(30) == 32 and model_module.padded_width(150) == 152
+    m = net(3, hidden=30)
+    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
+    g = graph_of(toy_episode(seed=3), 2)
+    pos = g.pos.clone().requires_grad_(True)
+    g = dataclasses.replace(g, pos=pos)
+    assert m.padded_weights()["edge_rest"][0][0].shape == (32, 32)
+    fast, naive = m(g), m.forward_naive(g)
+    torch.testing.assert_close(fast, naive, rtol=1e-5, atol=1e-6)
+    assert fast[: g.objects].abs().max() > 1e-4
+    grads = [torch.autograd.grad(out.square().sum(), [pos, *m.parameters()]) for out in (fast, naive)]
+    for a, b in zip(*grads, strict=True):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    with torch.no_grad():
+        assert torch.equal(m(g), fast.detach())  # the rollouts' path, on the kept weights
+        assert m.padded_weights() is m.padded_weights()  # padded once per rollout, not per step
+        m.prop_node.weight.mul_(2.0)  # in place, as an optimiser step or load_state_dict
+        assert not torch.equal(m(g), fast.detach())
+        torch.testing.assert_close(m(g), m.forward_naive(g), rtol=1e-5, atol=1e-6)
 
 
 def test_translation_invariance():

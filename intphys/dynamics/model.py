@@ -73,20 +73,55 @@ class SplitLinear(nn.Module):
 
     def forward(self, nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor,
                 edges: torch.Tensor | None) -> torch.Tensor:  # fmt: skip
-        r, s = self.receiver(nodes), self.sender(nodes)
-        if torch.is_grad_enabled():
-            # index_select: its backward (index_add_) is deterministic on the CPU, plain indexing's is not
-            out = r.index_select(0, rec).add_(s.index_select(0, snd))
-        else:  # rollouts: both gathers and their sum in one pass, the same values (tests)
-            out = nn.functional.embedding_bag(torch.stack([rec, snd + len(nodes)], 1), torch.cat([r, s]), mode="sum")
-        if self.edge is not None and edges is not None:
-            out = out.addmm_(edges, self.edge.weight.T)
-        return out
+        edge = self.edge.weight if self.edge is not None else None
+        return split_linear(nodes, rec, snd, self.receiver.weight, self.receiver.bias, self.sender.weight, edge, edges)
 
     def full(self, concatenated: torch.Tensor) -> torch.Tensor:
         """The same layer on [a_r, a_s, e] concatenated per edge (the reference)."""
         parts = [self.receiver.weight, self.sender.weight] + ([self.edge.weight] if self.edge is not None else [])
         return nn.functional.linear(concatenated, torch.cat(parts, 1), self.receiver.bias)
+
+
+def split_linear(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, w_rec: torch.Tensor,
+                 b_rec: torch.Tensor, w_snd: torch.Tensor, w_edge: torch.Tensor | None = None,
+                 edges: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """``SplitLinear`` on given weights: (E, out) pre-activations of the edges (rec, snd)."""
+    r, s = nn.functional.linear(nodes, w_rec, b_rec), nn.functional.linear(nodes, w_snd)
+    if torch.is_grad_enabled():
+        # index_select: its backward (index_add_) is deterministic on the CPU, plain indexing's is not
+        out = r.index_select(0, rec).add_(s.index_select(0, snd))
+    else:  # rollouts: both gathers and their sum in one pass, the same values (tests)
+        out = nn.functional.embedding_bag(torch.stack([rec, snd + len(nodes)], 1), torch.cat([r, s]), mode="sum")
+    if w_edge is not None and edges is not None:
+        out = out.addmm_(edges, w_edge.T)
+    return out
+
+
+PAD_MULTIPLE = 8
+"""The hidden width the products run at is rounded up to this: 8 float32 lanes of an
+AVX2 register. At the paper's 150 every (E, 150) x (150, 150) product ends its rows and
+columns in a partial vector, and on this AVX2 CPU ran at 80 GFLOP/s against 117 at 152
+(benchmarks/bench_dynamics.py --pad-compare)."""
+
+
+def padded_width(width: int) -> int:
+    return -(-width // PAD_MULTIPLE) * PAD_MULTIPLE
+
+
+def pad_linear(weight: torch.Tensor, bias: torch.Tensor | None, out: int,
+               segments: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor | None]:  # fmt: skip
+    """A linear layer's (weight, bias) for padded tensors: input segment k of width w_k
+    (of the concatenation the layer reads) sits in the first w_k of p_k columns, the rows
+    grow to ``out``; every added entry is zero, so a padded channel is exactly zero after
+    the layer and its ReLU, and the unpadded channels are the layer's own. Differentiable:
+    the padded entries' gradients fall away."""
+    widths = [w for w, _ in segments]
+    if all(w == p for w, p in segments) and out == weight.shape[0]:
+        return weight, bias
+    parts = torch.split(weight, widths, 1)
+    weight = torch.cat([nn.functional.pad(q, (0, p - w)) for q, (w, p) in zip(parts, segments, strict=True)], 1)
+    weight = nn.functional.pad(weight, (0, 0, 0, out - weight.shape[0]))
+    return weight, None if bias is None else nn.functional.pad(bias, (0, out - len(bias)))
 
 
 def linear_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
@@ -118,6 +153,22 @@ def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> to
     """Sum of the messages (E, C) per receiving node -> (nodes, C)."""
     out = messages.new_zeros(nodes, messages.shape[1])
     return out.index_add_(0, receivers, messages)
+
+
+def segment_offsets(receivers: torch.Tensor, nodes: int) -> torch.Tensor | None:
+    """Where each node's messages begin, for ``aggregate_sorted``; None unless the edges
+    are sorted by receiver."""
+    if len(receivers) > 1 and not bool((receivers[1:] >= receivers[:-1]).all()):
+        return None
+    return torch.searchsorted(receivers, torch.arange(nodes, device=receivers.device))
+
+
+def aggregate_sorted(messages: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``aggregate`` of messages sorted by receiver, as segment sums: the same values
+    (each row's sum in the same order, from zero), in a third of the time here. No
+    autograd (training keeps ``index_add_``, whose backward is a plain gather)."""
+    rows = torch.arange(len(messages), device=messages.device)
+    return nn.functional.embedding_bag(rows, messages, offsets, mode="sum")
 
 
 def aggregate_naive(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
@@ -187,15 +238,22 @@ class DynamicsNet(nn.Module):
             disp += self.raw_displacement(turned) @ r  # turned back: r^T d, row-wise
         return self._predict(g, disp / turns)
 
-    def cast_weights(self, dtype: torch.dtype) -> dict:
-        """The weights ``turned_displacement`` multiplies by, cast to ``dtype`` once and
-        kept until a parameter changes (its version counter moves on every in-place update:
-        an optimiser step, ``load_state_dict``): a rollout steps 60 times with the same."""
-        key = (dtype, tuple((q.data_ptr(), q._version) for q in self.parameters()))
-        cached = self.__dict__.get("_cast")
-        if cached is not None and cached[0] == key:
-            return cached[1]
+    def _kept(self, name: str, build) -> dict:
+        """``build()``, kept under ``name`` until a parameter changes (its version counter
+        moves on every in-place update: an optimiser step, ``load_state_dict``): a rollout
+        steps 60 times with the same weights."""
+        key = tuple((q.data_ptr(), q._version) for q in self.parameters())
+        cached = self.__dict__.setdefault("_kept_weights", {}).get(name)  # not a buffer: never saved, never moved
+        if cached is None or cached[0] != key:
+            cached = self.__dict__["_kept_weights"][name] = (key, build())
+        return cached[1]
 
+    def cast_weights(self, dtype: torch.dtype) -> dict:
+        """The weights ``turned_displacement`` multiplies by, cast to ``dtype`` once per
+        parameter change (``_kept``)."""
+        return self._kept(f"cast {dtype}", functools.partial(self._cast_weights, dtype))
+
+    def _cast_weights(self, dtype: torch.dtype) -> dict:
         def low(layer: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
             return layer.weight.detach().to(dtype), layer.bias.detach().to(dtype)
 
@@ -211,7 +269,6 @@ class DynamicsNet(nn.Module):
             "prop_edge": split(self.prop_edge), "prop_edge_self_t": self.prop_edge_self.weight.detach().T.to(dtype),
             "prop_node": [low(self.prop_node)],
         }  # fmt: skip
-        self.__dict__["_cast"] = (key, weights)  # not a buffer: never saved, never moved
         return weights
 
     def turned_displacement(self, g: Graph, turns: int, edge_dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -286,13 +343,56 @@ class DynamicsNet(nn.Module):
         shape motions and the rigid constraint are applied."""
         v, e = self.node_features(g), self.edge_features(g)
         rec, snd, n = g.receivers, g.senders, g.nodes
-        g_e = self.edge_rest(self.edge_in(v, rec, snd, e).relu_())
-        h = self.node_rest(torch.relu(self.node_in(torch.cat([v, aggregate(g_e, rec, n)], 1))))
+        w = self.padded_weights()
+        offsets = None if torch.is_grad_enabled() else segment_offsets(rec, n)
+
+        def agg(m: torch.Tensor) -> torch.Tensor:
+            return aggregate(m, rec, n) if offsets is None else aggregate_sorted(m, offsets)
+
+        def layers(x: torch.Tensor, wbs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+            for weight, bias in wbs:  # each followed by a ReLU
+                x = torch.addmm(bias, x, weight.T).relu_()  # on the product's fresh output, as nn.ReLU(inplace)
+            return x
+
+        g_e = layers(split_linear(v, rec, snd, *w["edge_in"], e).relu_(), w["edge_rest"])
+        h = layers(torch.cat([v, agg(g_e)], 1), w["node"])
         g_l = g_e
         for _ in range(self.steps):
-            g_l = self.prop_edge(h, rec, snd, None).addmm_(g_l, self.prop_edge_self.weight.T).relu_()
-            h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
-        return self.norm.displacement_inverse(self.predictor(h))
+            g_l = split_linear(h, rec, snd, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
+            h = layers(torch.cat([h, agg(g_l)], 1), w["prop_node"]) + h  # residual, as DPI-Net
+        h = layers(h, w["predictor"])
+        return self.norm.displacement_inverse(nn.functional.linear(h, *w["predictor_out"]))
+
+    def padded_weights(self) -> dict:
+        """Every layer's weights for ``raw_displacement``, which runs the hidden width
+        ``padded_width(hidden)`` wide (``pad_linear``: the extra channels stay exactly zero, so
+        it is this network, the sums in another order). Built on each call, from the
+        parameters, so autograd reaches them (a few small copies against a step's products);
+        without autograd, kept between the steps of a rollout (``_kept``)."""
+        if not torch.is_grad_enabled():
+            return self._kept("padded", self._padded_weights)
+        return self._padded_weights()
+
+    def _padded_weights(self) -> dict:
+        hid, wide = self.hidden, padded_width(self.hidden)
+        node_in, edge_in = self.edge_in.receiver.in_features, self.edge_in.edge.in_features
+        h = [(hid, wide)]
+
+        def pad(layer: nn.Linear, segments: list[tuple[int, int]], out: int = wide) -> tuple:
+            return pad_linear(layer.weight, layer.bias, out, segments)
+
+        ei, pe = self.edge_in, self.prop_edge
+        return {
+            "edge_in": (*pad(ei.receiver, [(node_in, node_in)]), pad(ei.sender, [(node_in, node_in)])[0],
+                        pad(ei.edge, [(edge_in, edge_in)])[0]),
+            "edge_rest": [pad(m, h) for m in self.edge_rest[::2]],  # its Linear layers, each followed by a ReLU
+            "node": [pad(self.node_in, [(node_in, node_in), (hid, wide)])] + [pad(m, h) for m in self.node_rest[::2]],
+            "prop_edge": (*pad(pe.receiver, h), pad(pe.sender, h)[0]),
+            "prop_edge_self": pad(self.prop_edge_self, h)[0],
+            "prop_node": [pad(self.prop_node, h + h)],
+            "predictor": [pad(m, h) for m in self.predictor[:-1:2]],
+            "predictor_out": pad(self.predictor[-1], h, 3),
+        }  # fmt: skip
 
     def forward_naive(self, g: Graph) -> torch.Tensor:
         """``forward`` as Algorithm 1 reads: every edge layer on its concatenated inputs,

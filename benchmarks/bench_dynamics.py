@@ -2,7 +2,7 @@
 rigid constraint included) for graphs of 300 and 700 object nodes with about 25
 neighbours each, at the default model size (150 hidden, L from params), no autograd,
 beside the floor that the per-edge products alone set on this machine (2 + L products of
-(E, 152) by (152, 152), the padded width the network runs at, at the best rate of that
+(E, 152) by (152, 152), the padded width the rollouts run at, at the best rate of that
 product measured in the same run),
 with the allocator tuned as the dynamics stages tune it (``--default-allocator``: glibc's
 defaults, to measure what the tuning is worth).
@@ -11,9 +11,8 @@ With ``--train``, also a training step on the same graphs (forward, backward of 
 sum of the prediction, Adam), which the stages' wall time is mostly made of. With
 ``--turns K``, also the network averaged over K turns about the vertical axis, as the
 rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--pad-compare``,
-the network step and a training step (forward, backward, Adam) with the hidden width
-padded to a multiple of 8 (``PAD_MULTIPLE``, as the stages run) against unpadded, in
-alternating rounds of one run. With ``--bfloat16``,
+the network step with the hidden width padded to a multiple of 8 (``PAD_MULTIPLE``, as
+the rollouts run) against unpadded, in alternating rounds of one run. With ``--bfloat16``,
 also the steps with their products in bfloat16 (``dynamics.rollout_dtype``), each beside
 the float32 step in the same run, with the bfloat16 step's difference from the float32
 one, relative to the size of one plain float32 step (the predictor's last layer drawn at
@@ -100,34 +99,24 @@ def step_ms(step, repeats: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def pad_compare(model: DynamicsNet, g, rounds: int) -> tuple[dict, dict]:
-    """Median seconds of the network step and of a training step, keyed by PAD_MULTIPLE
-    (1: unpadded; the module's own), measured in alternating rounds."""
+def pad_compare(model: DynamicsNet, g, rounds: int) -> dict:
+    """Median seconds of the network step (no autograd) keyed by PAD_MULTIPLE (1:
+    unpadded; the module's own), measured in alternating rounds."""
     pads = (1, model_module.PAD_MULTIPLE)
-    m = copy.deepcopy(model)
-    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
-    opt = torch.optim.Adam(m.parameters(), 1e-4)
-    net, train = {p: [] for p in pads}, {p: [] for p in pads}
+    times = {p: [] for p in pads}
     try:
-        for r in range(rounds + 2):
-            for p in pads:
-                model_module.PAD_MULTIPLE = p
-                with torch.no_grad():
-                    m.eval()(g)  # builds the kept padded weights, as a rollout's first step
+        with torch.no_grad():
+            for r in range(rounds + 2):
+                for p in pads:
+                    model_module.PAD_MULTIPLE = p
+                    model(g)  # pads the weights once, as a rollout's first step does
                     t0 = time.perf_counter()
-                    m(g)
-                    t1 = time.perf_counter()
-                m.train()
-                opt.zero_grad()
-                m(g).square().sum().backward()
-                opt.step()
-                t2 = time.perf_counter()
-                if r >= 2:  # warm-up
-                    net[p].append(t1 - t0)
-                    train[p].append(t2 - t1)
+                    model(g)
+                    if r >= 2:  # warm-up
+                        times[p].append(time.perf_counter() - t0)
     finally:
         model_module.PAD_MULTIPLE = pads[1]
-    return ({p: statistics.median(v) for p, v in net.items()}, {p: statistics.median(v) for p, v in train.items()})
+    return {p: statistics.median(v) for p, v in times.items()}
 
 
 def random_last(model: DynamicsNet) -> DynamicsNet:
@@ -200,11 +189,9 @@ def main() -> None:
                          f"difference {diff:.2%} of a float32 step) | <= {target:.0f} ms")
             print(line)
         if args.pad_compare:
-            net, train = pad_compare(model, g, args.repeats)
-            one, pad = 1, model_module.PAD_MULTIPLE
-            print(f"{nodes} nodes: hidden {d.hidden} unpadded -> padded to {padded_width(d.hidden)}: network "
-                  f"{1e3 * net[one]:.1f} -> {1e3 * net[pad]:.1f} ms ({net[one] / net[pad]:.2f}x), training step "
-                  f"{1e3 * train[one]:.1f} -> {1e3 * train[pad]:.1f} ms ({train[one] / train[pad]:.2f}x)")
+            net, one, pad = pad_compare(model, g, args.repeats), 1, model_module.PAD_MULTIPLE
+            print(f"{nodes} nodes: network step, hidden {d.hidden} unpadded -> padded to {padded_width(d.hidden)}: "
+                  f"{1e3 * net[one]:.1f} -> {1e3 * net[pad]:.1f} ms ({net[one] / net[pad]:.2f}x)")
         if args.train:
             print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
 

@@ -122,9 +122,6 @@ def test_graph_holds_only_the_shape_points_in_reach_and_shapes_only_send():
     d = np.linalg.norm(shapes[:, None] - ep.frames[3][0][None], axis=-1).min(1)
     assert (d <= 0.35 + 1e-6).all()
     assert (g.cls[g.receivers] != SHAPE_CLASS).all() and (g.cls[g.senders] == SHAPE_CLASS).any()
-    assert bool((g.receivers[1:] >= g.receivers[:-1]).all())  # sorted by receiver, for the segment sums
-    batch, _ = batch_graphs([g, graph_of(ep, 4)])
-    assert model_module.segment_offsets(batch.receivers, batch.nodes) is not None  # and kept so when batched
 
 
 def test_batched_graphs_predict_what_each_graph_predicts_alone():
@@ -164,16 +161,6 @@ def test_aggregate_equals_naive():
     torch.testing.assert_close(aggregate(m, r, 10), aggregate_naive(m, r, 10))
 
 
-def test_segment_sums_of_sorted_edges_equal_aggregate_bit_for_bit():
-    m, r = torch.randn(50, 4), torch.randint(0, 9, (50,))  # node 9 (and any other not drawn) gets no message
-    assert model_module.segment_offsets(r, 10) is None or bool((r[1:] >= r[:-1]).all())  # unsorted: None
-    assert model_module.segment_offsets(torch.tensor([0, 2, 1]), 3) is None
-    order = torch.argsort(r, stable=True)
-    offsets = model_module.segment_offsets(r[order], 10)
-    assert torch.equal(model_module.aggregate_sorted(m[order], offsets), aggregate(m[order], r[order], 10))
-    torch.testing.assert_close(model_module.aggregate_sorted(m[order], offsets), aggregate_naive(m, r, 10))
-
-
 def test_forward_equals_algorithm_1_written_out_values_and_gradients():
     m = net(3)
     torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # else an untrained model predicts zeros
@@ -202,28 +189,28 @@ def test_pad_linear_gives_the_layer_itself_and_zero_channels():
     assert model_module.pad_linear(layer.weight, layer.bias, 6, [(11, 11)])[0] is layer.weight  # nothing to pad
 
 
-def test_a_padded_width_is_the_same_network_values_and_gradients():
-    """hidden 30 runs 32 wide (``PAD_MULTIPLE``): the same outputs and parameter gradients
-    as Algorithm 1 written out at 30, and the gradients reach the 30-wide parameters."""
+def test_a_padded_width_is_the_same_network_and_training_keeps_the_plain_one():
+    """hidden 30 rolls out 32 wide (``PAD_MULTIPLE``): the same outputs as Algorithm 1
+    written out at 30 and as the autograd path, which stays 30 wide, bit for bit the
+    modules' products (training is unchanged by the padding)."""
     assert model_module.padded_width(30) == 32 and model_module.padded_width(150) == 152
     m = net(3, hidden=30)
     torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
     g = graph_of(toy_episode(seed=3), 2)
-    pos = g.pos.clone().requires_grad_(True)
-    g = dataclasses.replace(g, pos=pos)
-    assert m.padded_weights()["edge_rest"][0][0].shape == (32, 32)
-    fast, naive = m(g), m.forward_naive(g)
-    torch.testing.assert_close(fast, naive, rtol=1e-5, atol=1e-6)
-    assert fast[: g.objects].abs().max() > 1e-4
-    grads = [torch.autograd.grad(out.square().sum(), [pos, *m.parameters()]) for out in (fast, naive)]
-    for a, b in zip(*grads, strict=True):
-        assert a.shape == b.shape
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    kept = m.padded_weights
+    m.padded_weights = lambda: pytest.fail("the autograd path padded")  # instance attribute: shadows the method
+    trained = m(g)  # autograd on: the 30-wide modules
+    del m.padded_weights
+    assert m.padded_weights == kept and trained.requires_grad
     with torch.no_grad():
-        assert torch.equal(m(g), fast.detach())  # the rollouts' path, on the kept weights
+        assert m.padded_weights()["edge_rest"][0][0].shape == (32, 32)
+        rolled = m(g)
+        torch.testing.assert_close(rolled, m.forward_naive(g), rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(rolled, trained.detach(), rtol=1e-5, atol=1e-6)
+        assert rolled[: g.objects].abs().max() > 1e-4  # the objects do move
         assert m.padded_weights() is m.padded_weights()  # padded once per rollout, not per step
         m.prop_node.weight.mul_(2.0)  # in place, as an optimiser step or load_state_dict
-        assert not torch.equal(m(g), fast.detach())
+        assert not torch.equal(m(g), rolled)
         torch.testing.assert_close(m(g), m.forward_naive(g), rtol=1e-5, atol=1e-6)
 
 

@@ -3,8 +3,7 @@ the actuated and static shapes within reach, with edges between points closer th
 radius delta (the paper's "Graph building").
 
 Shapes only send: their next state is known, so no message needs to reach them. Every
-edge is (receiver, sender); both directions of an object-object pair are edges; the edges
-are sorted by receiver (``build_graph``; ``batch_graphs`` keeps the order).
+edge is (receiver, sender); both directions of an object-object pair are edges.
 """
 
 from __future__ import annotations
@@ -100,8 +99,6 @@ def build_graph(
     p = len(points)
     receivers = np.concatenate([rec, oi])
     senders = np.concatenate([snd, p + sj.reshape(-1)])
-    order = np.argsort(receivers, kind="stable")  # by receiver: the rollouts sum messages as segments
-    receivers, senders = receivers[order], senders[order]
     dev, dt = points.device, points.dtype
     obj_cls = label_class(labels)
     inst = np.where(labels >= CUBE0, labels.astype(np.int64) - CUBE0, -1)

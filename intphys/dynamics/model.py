@@ -98,10 +98,10 @@ def split_linear(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, w_re
 
 
 PAD_MULTIPLE = 8
-"""The hidden width the products run at is rounded up to this: 8 float32 lanes of an
-AVX2 register. At the paper's 150 every (E, 150) x (150, 150) product ends its rows and
-columns in a partial vector, and on this AVX2 CPU ran at 80 GFLOP/s against 117 at 152
-(benchmarks/bench_dynamics.py --pad-compare)."""
+"""The hidden width the float32 rollouts' products run at is rounded up to this: 8
+float32 lanes of an AVX2 register. At the paper's 150 every (E, 150) x (150, 150) product ends its rows
+in a partial vector: a bare product ran at 80-90 GFLOP/s against 115-117 at 152 on an
+AVX2 CPU, and the whole step 1.2-1.3x faster (benchmarks/bench_dynamics.py --pad-compare)."""
 
 
 def padded_width(width: int) -> int:
@@ -153,22 +153,6 @@ def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> to
     """Sum of the messages (E, C) per receiving node -> (nodes, C)."""
     out = messages.new_zeros(nodes, messages.shape[1])
     return out.index_add_(0, receivers, messages)
-
-
-def segment_offsets(receivers: torch.Tensor, nodes: int) -> torch.Tensor | None:
-    """Where each node's messages begin, for ``aggregate_sorted``; None unless the edges
-    are sorted by receiver."""
-    if len(receivers) > 1 and not bool((receivers[1:] >= receivers[:-1]).all()):
-        return None
-    return torch.searchsorted(receivers, torch.arange(nodes, device=receivers.device))
-
-
-def aggregate_sorted(messages: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
-    """``aggregate`` of messages sorted by receiver, as segment sums: the same values
-    (each row's sum in the same order, from zero), in a third of the time here. No
-    autograd (training keeps ``index_add_``, whose backward is a plain gather)."""
-    rows = torch.arange(len(messages), device=messages.device)
-    return nn.functional.embedding_bag(rows, messages, offsets, mode="sum")
 
 
 def aggregate_naive(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
@@ -340,38 +324,48 @@ class DynamicsNet(nn.Module):
 
     def raw_displacement(self, g: Graph) -> torch.Tensor:
         """(N, 3) the state predictor's displacement of every node, before the known
-        shape motions and the rigid constraint are applied."""
+        shape motions and the rigid constraint are applied. Without autograd (rollouts,
+        validation) on the padded width (``padded_displacement``)."""
+        if not torch.is_grad_enabled() and padded_width(self.hidden) != self.hidden:
+            return self.padded_displacement(g)
+        v, e = self.node_features(g), self.edge_features(g)
+        rec, snd, n = g.receivers, g.senders, g.nodes
+        g_e = self.edge_rest(self.edge_in(v, rec, snd, e).relu_())
+        h = self.node_rest(torch.relu(self.node_in(torch.cat([v, aggregate(g_e, rec, n)], 1))))
+        g_l = g_e
+        for _ in range(self.steps):
+            g_l = self.prop_edge(h, rec, snd, None).addmm_(g_l, self.prop_edge_self.weight.T).relu_()
+            h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
+        return self.norm.displacement_inverse(self.predictor(h))
+
+    def padded_displacement(self, g: Graph) -> torch.Tensor:
+        """``raw_displacement`` run ``padded_width(hidden)`` wide (no autograd): every
+        layer's weights get zero rows and columns (``pad_linear``), so the extra channels
+        stay exactly zero and this is the same network, its sums in another order (tests).
+        Training keeps the 150-wide products, bit for bit what it was: a retrain on the
+        padded width, the same network to rounding, came out another model (README)."""
         v, e = self.node_features(g), self.edge_features(g)
         rec, snd, n = g.receivers, g.senders, g.nodes
         w = self.padded_weights()
-        offsets = None if torch.is_grad_enabled() else segment_offsets(rec, n)
-
-        def agg(m: torch.Tensor) -> torch.Tensor:
-            return aggregate(m, rec, n) if offsets is None else aggregate_sorted(m, offsets)
 
         def layers(x: torch.Tensor, wbs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
             for weight, bias in wbs:  # each followed by a ReLU
-                x = torch.addmm(bias, x, weight.T).relu_()  # on the product's fresh output, as nn.ReLU(inplace)
+                x = torch.addmm(bias, x, weight.T).relu_()
             return x
 
         g_e = layers(split_linear(v, rec, snd, *w["edge_in"], e).relu_(), w["edge_rest"])
-        h = layers(torch.cat([v, agg(g_e)], 1), w["node"])
+        h = layers(torch.cat([v, aggregate(g_e, rec, n)], 1), w["node"])
         g_l = g_e
         for _ in range(self.steps):
             g_l = split_linear(h, rec, snd, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
-            h = layers(torch.cat([h, agg(g_l)], 1), w["prop_node"]) + h  # residual, as DPI-Net
+            h = layers(torch.cat([h, aggregate(g_l, rec, n)], 1), w["prop_node"]) + h  # residual, as DPI-Net
         h = layers(h, w["predictor"])
         return self.norm.displacement_inverse(nn.functional.linear(h, *w["predictor_out"]))
 
     def padded_weights(self) -> dict:
-        """Every layer's weights for ``raw_displacement``, which runs the hidden width
-        ``padded_width(hidden)`` wide (``pad_linear``: the extra channels stay exactly zero, so
-        it is this network, the sums in another order). Built on each call, from the
-        parameters, so autograd reaches them (a few small copies against a step's products);
-        without autograd, kept between the steps of a rollout (``_kept``)."""
-        if not torch.is_grad_enabled():
-            return self._kept("padded", self._padded_weights)
-        return self._padded_weights()
+        """Every layer's weights for ``padded_displacement``, padded once per parameter
+        change (``_kept``): a rollout steps 60 times with the same."""
+        return self._kept(f"padded {padded_width(self.hidden)}", self._padded_weights)
 
     def _padded_weights(self) -> dict:
         hid, wide = self.hidden, padded_width(self.hidden)
@@ -379,7 +373,8 @@ class DynamicsNet(nn.Module):
         h = [(hid, wide)]
 
         def pad(layer: nn.Linear, segments: list[tuple[int, int]], out: int = wide) -> tuple:
-            return pad_linear(layer.weight, layer.bias, out, segments)
+            bias = None if layer.bias is None else layer.bias.detach()
+            return pad_linear(layer.weight.detach(), bias, out, segments)
 
         ei, pe = self.edge_in, self.prop_edge
         return {

@@ -99,9 +99,10 @@ def split_linear(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, w_re
 
 PAD_MULTIPLE = 8
 """The hidden width the float32 rollouts' products run at is rounded up to this: 8
-float32 lanes of an AVX2 register. At the paper's 150 every (E, 150) x (150, 150) product ends its rows
-in a partial vector: a bare product ran at 80-90 GFLOP/s against 115-117 at 152 on an
-AVX2 CPU, and the whole step 1.2-1.3x faster (benchmarks/bench_dynamics.py --pad-compare)."""
+float32 lanes of an AVX2 register. At the paper's 150 every (E, 150) x (150, 150)
+product ends its rows in a partial vector: a bare product ran at 80-90 GFLOP/s against
+115-117 at 152 on an AVX2 CPU, and the whole step 1.2-1.4x faster
+(benchmarks/bench_dynamics.py --pad-compare)."""
 
 
 def padded_width(width: int) -> int:
@@ -113,12 +114,10 @@ def pad_linear(weight: torch.Tensor, bias: torch.Tensor | None, out: int,
     """A linear layer's (weight, bias) for padded tensors: input segment k of width w_k
     (of the concatenation the layer reads) sits in the first w_k of p_k columns, the rows
     grow to ``out``; every added entry is zero, so a padded channel is exactly zero after
-    the layer and its ReLU, and the unpadded channels are the layer's own. Differentiable:
-    the padded entries' gradients fall away."""
-    widths = [w for w, _ in segments]
+    the layer and its ReLU, and the unpadded channels are the layer's own."""
     if all(w == p for w, p in segments) and out == weight.shape[0]:
         return weight, bias
-    parts = torch.split(weight, widths, 1)
+    parts = torch.split(weight, [w for w, _ in segments], 1)
     weight = torch.cat([nn.functional.pad(q, (0, p - w)) for q, (w, p) in zip(parts, segments, strict=True)], 1)
     weight = nn.functional.pad(weight, (0, 0, 0, out - weight.shape[0]))
     return weight, None if bias is None else nn.functional.pad(bias, (0, out - len(bias)))
@@ -350,7 +349,7 @@ class DynamicsNet(nn.Module):
 
         def layers(x: torch.Tensor, wbs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
             for weight, bias in wbs:  # each followed by a ReLU
-                x = torch.addmm(bias, x, weight.T).relu_()
+                x = linear_relu(x, weight, bias)
             return x
 
         g_e = layers(split_linear(v, rec, snd, *w["edge_in"], e).relu_(), w["edge_rest"])

@@ -11,8 +11,9 @@ With ``--train``, also a training step on the same graphs (forward, backward of 
 sum of the prediction, Adam), which the stages' wall time is mostly made of. With
 ``--turns K``, also the network averaged over K turns about the vertical axis, as the
 rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--pad-compare``,
-the network step with the hidden width padded to a multiple of 8 (``PAD_MULTIPLE``, as
-the rollouts run) against unpadded, in alternating rounds of one run. With ``--bfloat16``,
+the network step as the rollouts run it (the hidden width padded to a multiple of 8,
+``PAD_MULTIPLE``, the edges in receiver order for segment sums) against training's path
+(unpadded, ``index_add_``), in alternating rounds of one run. With ``--bfloat16``,
 also the steps with their products in bfloat16 (``dynamics.rollout_dtype``), each beside
 the float32 step in the same run, with the bfloat16 step's difference from the float32
 one, relative to the size of one plain float32 step (the predictor's last layer drawn at
@@ -100,8 +101,9 @@ def step_ms(step, repeats: int) -> float:
 
 
 def pad_compare(model: DynamicsNet, g, rounds: int) -> dict:
-    """Median seconds of the network step (no autograd) keyed by PAD_MULTIPLE (1:
-    unpadded; the module's own), measured in alternating rounds."""
+    """Median seconds of the network step (no autograd) keyed by PAD_MULTIPLE (1: no
+    padding, which runs training's path; the module's own: the rollouts'), measured in
+    alternating rounds."""
     pads = (1, model_module.PAD_MULTIPLE)
     times = {p: [] for p in pads}
     try:
@@ -135,7 +137,7 @@ def main() -> None:
     ap.add_argument("--train", action="store_true", help="also time a training step on the same graphs")
     ap.add_argument("--turns", type=int, default=1, help="also time the network averaged over this many turns")
     ap.add_argument("--bfloat16", action="store_true", help="also time the steps with bfloat16 products")
-    ap.add_argument("--pad-compare", action="store_true", help="also time the padded width against unpadded")
+    ap.add_argument("--pad-compare", action="store_true", help="also time the rollouts' path against training's")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
@@ -190,7 +192,8 @@ def main() -> None:
             print(line)
         if args.pad_compare:
             net, one, pad = pad_compare(model, g, args.repeats), 1, model_module.PAD_MULTIPLE
-            print(f"{nodes} nodes: network step, hidden {d.hidden} unpadded -> padded to {padded_width(d.hidden)}: "
+            print(f"{nodes} nodes: network step, training's path ({d.hidden} wide, index_add_) -> rollouts' "
+                  f"({padded_width(d.hidden)} wide, receiver order): "
                   f"{1e3 * net[one]:.1f} -> {1e3 * net[pad]:.1f} ms ({net[one] / net[pad]:.2f}x)")
         if args.train:
             print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")

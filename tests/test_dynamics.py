@@ -23,10 +23,14 @@ from intphys.dynamics.graph import SHAPE_CLASS, batch_graphs, build_graph, radiu
 from intphys.dynamics.model import (
     DynamicsNet,
     Normaliser,
+    SplitLinear,
     aggregate,
     aggregate_naive,
+    aggregate_sorted,
+    gather_ends,
     linear_relu,
     linear_relu_naive,
+    receiver_segments,
     relu_,
     rigid_fit,
     rigid_project,
@@ -161,6 +165,30 @@ def test_aggregate_equals_naive():
     torch.testing.assert_close(aggregate(m, r, 10), aggregate_naive(m, r, 10))
 
 
+def test_receiver_segments_sort_stably_and_their_sums_are_the_training_sums_bit_for_bit():
+    m, r = torch.randn(200, 4), torch.randint(0, 8, (200,))  # nodes 8 and 9 receive nothing
+    for nodes in (10, 40_000):  # 16-bit keys sorted by numpy; past them, torch's sort
+        order, offsets = receiver_segments(r, nodes)
+        assert torch.equal(order, torch.argsort(r, stable=True))
+        assert torch.equal(offsets[:10], torch.searchsorted(r[order], torch.arange(10))) and len(offsets) == nodes
+    order, offsets = receiver_segments(r, 10)
+    sums = aggregate_sorted(m[order], offsets)
+    torch.testing.assert_close(sums, aggregate_naive(m, r, 10))
+    # each receiver's messages summed in their order, as index_add_: rollouts keep their values
+    assert torch.equal(sums, aggregate(m, r, 10)) and torch.equal(sums[8:], torch.zeros(2, 4))
+
+
+def test_gather_ends_is_the_split_layer_on_the_node_parts():
+    layer, nodes = SplitLinear(5, 0, 6), torch.randn(7, 5)
+    rec, snd = torch.randint(0, 7, (30,)), torch.randint(0, 7, (30,))
+    weight = torch.cat([layer.receiver.weight, layer.sender.weight])
+    bias = torch.cat([layer.receiver.bias, torch.zeros(6)])
+    with torch.no_grad():
+        torch.testing.assert_close(gather_ends(nodes, rec, snd, weight, bias), layer(nodes, rec, snd, None))
+        torch.testing.assert_close(gather_ends(nodes, rec, snd, weight, bias),
+                                   layer.full(torch.cat([nodes[rec], nodes[snd]], 1)))  # fmt: skip
+
+
 def test_forward_equals_algorithm_1_written_out_values_and_gradients():
     m = net(3)
     torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # else an untrained model predicts zeros
@@ -209,6 +237,8 @@ def test_a_padded_width_is_the_same_network_and_training_keeps_the_plain_one():
         torch.testing.assert_close(rolled, trained.detach(), rtol=1e-5, atol=1e-6)
         assert rolled[: g.objects].abs().max() > 1e-4  # the objects do move
         assert m.padded_weights() is m.padded_weights()  # padded once per rollout, not per step
+        shapes = g.cls == SHAPE_CLASS  # their predictor rows are never run: they take their known step
+        assert shapes.any() and torch.equal(m.raw_displacement(g)[shapes], torch.zeros(int(shapes.sum()), 3))
         m.prop_node.weight.mul_(2.0)  # in place, as an optimiser step or load_state_dict
         assert not torch.equal(m(g), rolled)
         torch.testing.assert_close(m(g), m.forward_naive(g), rtol=1e-5, atol=1e-6)

@@ -21,6 +21,7 @@ import dataclasses
 import functools
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -97,6 +98,15 @@ def split_linear(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, w_re
     return out
 
 
+def gather_ends(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, weight: torch.Tensor,
+                bias: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """``split_linear``'s node parts without autograd, for ``weight`` [A; B] and ``bias``
+    [b; 0]: one product gives each node's (receiver, sender) parts as rows 2i and 2i + 1,
+    one pass gathers and sums them per edge."""
+    parts = nn.functional.linear(nodes, weight, bias).view(2 * len(nodes), -1)
+    return nn.functional.embedding_bag(torch.stack([rec * 2, snd * 2 + 1], 1), parts, mode="sum")
+
+
 PAD_MULTIPLE = 8
 """The hidden width the float32 rollouts' products run at is rounded up to this: 8
 float32 lanes of an AVX2 register. At the paper's 150 every (E, 150) x (150, 150)
@@ -152,6 +162,25 @@ def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> to
     """Sum of the messages (E, C) per receiving node -> (nodes, C)."""
     out = messages.new_zeros(nodes, messages.shape[1])
     return out.index_add_(0, receivers, messages)
+
+
+def receiver_segments(receivers: torch.Tensor, nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The edges' stable order by receiver, and each node's first edge in that order:
+    sums per receiver then run as segment sums (``aggregate_sorted``), 4x faster than
+    ``index_add_`` here, and each receiver's messages keep their order. On the CPU,
+    graphs under 32,768 nodes sort 16-bit keys, which numpy's stable sort radix-sorts
+    (0.14 ms against 1.0 ms for int64 keys at 18,000 edges)."""
+    if receivers.device.type == "cpu" and nodes <= 1 << 15:
+        order = torch.from_numpy(np.argsort(receivers.numpy().astype(np.int16), kind="stable"))
+    else:
+        order = torch.argsort(receivers, stable=True)
+    return order, torch.searchsorted(receivers[order], torch.arange(nodes, device=receivers.device))
+
+
+def aggregate_sorted(messages: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``aggregate`` of messages sorted by receiver, node i's from row ``offsets[i]``."""
+    rows = torch.arange(len(messages), device=messages.device)
+    return nn.functional.embedding_bag(rows, messages, offsets, mode="sum")
 
 
 def aggregate_naive(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> torch.Tensor:
@@ -269,10 +298,8 @@ class DynamicsNet(nn.Module):
         the step moved twice as far from the float32 one)."""
         rots = torch.stack([_turn(2 * math.pi * k / turns, g.pos) for k in range(turns)])  # (T, 3, 3)
         n, e_count, hid, dt, f32 = g.nodes, len(g.receivers), self.hidden, edge_dtype, g.pos.dtype
-        order = torch.argsort(g.receivers, stable=True)  # stable: each receiver's messages in their order
+        order, offsets = receiver_segments(g.receivers, n)
         rec, snd = g.receivers[order], g.senders[order]
-        offsets = torch.searchsorted(rec, torch.arange(n, device=rec.device))
-        edge_rows = torch.arange(e_count, device=rec.device)
         # the node and edge features of each turned graph, as node_features / edge_features
         hist = self.norm.displacement(torch.einsum("nhc,kdc->nkhd", g.history, rots)).reshape(n, turns, -1)
         nxt = self.norm.displacement(torch.einsum("nc,kdc->nkd", g.next_disp, rots))
@@ -295,8 +322,7 @@ class DynamicsNet(nn.Module):
             return nn.functional.embedding_bag(bag, parts, mode="sum")
 
         def aggregate_turns(m: torch.Tensor) -> torch.Tensor:  # (E * T, hid) -> (N, T, hid), float32
-            sums = nn.functional.embedding_bag(edge_rows, m.view(e_count, turns * hid), offsets, mode="sum")
-            return sums.to(f32).view(n, turns, hid)
+            return aggregate_sorted(m.view(e_count, turns * hid), offsets).to(f32).view(n, turns, hid)
 
         def node_layers(x: torch.Tensor, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
             y = x.reshape(n * turns, -1).to(dt)
@@ -324,7 +350,8 @@ class DynamicsNet(nn.Module):
     def raw_displacement(self, g: Graph) -> torch.Tensor:
         """(N, 3) the state predictor's displacement of every node, before the known
         shape motions and the rigid constraint are applied. Without autograd (rollouts,
-        validation) on the padded width (``padded_displacement``)."""
+        validation) on the padded width (``padded_displacement``), which leaves the shape
+        nodes' at zero."""
         if not torch.is_grad_enabled() and padded_width(self.hidden) != self.hidden:
             return self.padded_displacement(g)
         v, e = self.node_features(g), self.edge_features(g)
@@ -341,10 +368,14 @@ class DynamicsNet(nn.Module):
         """``raw_displacement`` run ``padded_width(hidden)`` wide (no autograd): every
         layer's weights get zero rows and columns (``pad_linear``), so the extra channels
         stay exactly zero and this is the same network, its sums in another order (tests).
-        Training keeps the 150-wide products, bit for bit what it was: a retrain on the
-        padded width, the same network to rounding, came out another model (README)."""
+        The edges are taken in receiver order, for segment sums (``receiver_segments``).
+        Training keeps the 150-wide products and ``index_add_``, bit for bit what it was:
+        a retrain on the padded width, the same network to rounding, came out another
+        model (README)."""
+        order, offsets = receiver_segments(g.receivers, g.nodes)
+        g = dataclasses.replace(g, receivers=g.receivers[order], senders=g.senders[order])
         v, e = self.node_features(g), self.edge_features(g)
-        rec, snd, n = g.receivers, g.senders, g.nodes
+        rec, snd = g.receivers, g.senders
         w = self.padded_weights()
 
         def layers(x: torch.Tensor, wbs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -352,14 +383,19 @@ class DynamicsNet(nn.Module):
                 x = linear_relu(x, weight, bias)
             return x
 
-        g_e = layers(split_linear(v, rec, snd, *w["edge_in"], e).relu_(), w["edge_rest"])
-        h = layers(torch.cat([v, aggregate(g_e, rec, n)], 1), w["node"])
+        g_e = gather_ends(v, rec, snd, *w["edge_in"]).addmm_(e, w["edge_in_edge"].T).relu_()
+        g_e = layers(g_e, w["edge_rest"])
+        h = layers(torch.cat([v, aggregate_sorted(g_e, offsets)], 1), w["node"])
         g_l = g_e
         for _ in range(self.steps):
-            g_l = split_linear(h, rec, snd, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
-            h = layers(torch.cat([h, aggregate(g_l, rec, n)], 1), w["prop_node"]) + h  # residual, as DPI-Net
-        h = layers(h, w["predictor"])
-        return self.norm.displacement_inverse(nn.functional.linear(h, *w["predictor_out"]))
+            g_l = gather_ends(h, rec, snd, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
+            h = layers(torch.cat([h, aggregate_sorted(g_l, offsets)], 1), w["prop_node"]) + h  # residual, as DPI-Net
+        # the object nodes only, as turned_displacement: the shapes take their known step (_predict)
+        objects = torch.nonzero(g.cls != SHAPE_CLASS).squeeze(1)
+        h = layers(h.index_select(0, objects), w["predictor"])
+        out = torch.zeros_like(g.pos)
+        out[objects] = self.norm.displacement_inverse(nn.functional.linear(h, *w["predictor_out"]))
+        return out
 
     def padded_weights(self) -> dict:
         """Every layer's weights for ``padded_displacement``, padded once per parameter
@@ -375,13 +411,16 @@ class DynamicsNet(nn.Module):
             bias = None if layer.bias is None else layer.bias.detach()
             return pad_linear(layer.weight.detach(), bias, out, segments)
 
-        ei, pe = self.edge_in, self.prop_edge
+        def ends(layer: SplitLinear, segments: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+            (w_rec, b_rec), (w_snd, _) = pad(layer.receiver, segments), pad(layer.sender, segments)
+            return torch.cat([w_rec, w_snd]), torch.cat([b_rec, torch.zeros_like(b_rec)])  # for gather_ends
+
         return {
-            "edge_in": (*pad(ei.receiver, [(node_in, node_in)]), pad(ei.sender, [(node_in, node_in)])[0],
-                        pad(ei.edge, [(edge_in, edge_in)])[0]),
+            "edge_in": ends(self.edge_in, [(node_in, node_in)]),
+            "edge_in_edge": pad(self.edge_in.edge, [(edge_in, edge_in)])[0],
             "edge_rest": [pad(m, h) for m in self.edge_rest[::2]],  # its Linear layers, each followed by a ReLU
             "node": [pad(self.node_in, [(node_in, node_in), (hid, wide)])] + [pad(m, h) for m in self.node_rest[::2]],
-            "prop_edge": (*pad(pe.receiver, h), pad(pe.sender, h)[0]),
+            "prop_edge": ends(self.prop_edge, h),
             "prop_edge_self": pad(self.prop_edge_self, h)[0],
             "prop_node": [pad(self.prop_node, h + h)],
             "predictor": [pad(m, h) for m in self.predictor[:-1:2]],

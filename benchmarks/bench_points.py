@@ -6,7 +6,8 @@ query, threshold, labels, farthest point sampling) on real frames of the render 
 - paper: the paper's sizes, a 5 x 512 field (3 blocks per view) conditioned on all 6
   views on a 40^3 grid (70^3 for GranularPush), untrained (its weights change which cells
   are occupied, not the cost of a query), against a dense query of the whole grid; in
-  float32 and with ``compute_dtype`` bfloat16 (the same weights), each timed twice,
+  float32 and with ``compute_dtype`` bfloat16 (the same weights; only where the CPU has
+  bfloat16 units, which torch elsewhere emulates about 100x slower), each timed twice,
   interleaved, the better kept. An untrained field marks no block dense, so its frames
   query no fine cell; a trained one would. So the fine query is also timed on as many
   cells of the frame's visual hull as the trained default field queries of its own grid
@@ -40,6 +41,7 @@ from intphys.perception.model import PixelNeRF  # noqa: E402
 from intphys.points.extract import extract_frame, in_visual_hull, query_field  # noqa: E402
 from intphys.points.run import extract_settings, load_perception  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
+from intphys.runtime import native_bfloat16  # noqa: E402
 
 
 def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, list[tuple]]:
@@ -105,14 +107,18 @@ def main() -> None:
                                    fps_ratio=p.points.fps_ratio[args.scene]["paper"])  # fmt: skip
     torch.manual_seed(0)
     big = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale).eval()
+    models = {"float32": big}
+    if native_bfloat16("cpu"):  # elsewhere torch emulates it, 100x slower, and compute_dtype auto never takes it
+        low = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale,
+                        compute_dtype=torch.bfloat16).eval()  # fmt: skip
+        low.load_state_dict(big.state_dict())
+        models["bfloat16"] = low
     views = list(range(len(w2c)))
-    t_paper, res_p = time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])
-    low = PixelNeRF(512, 5, 3, p.perception.pe_frequencies, p.perception.pe_scale,
-                    compute_dtype=torch.bfloat16).eval()  # fmt: skip
-    low.load_state_dict(big.state_dict())
-    t_low, _ = time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])
-    t_paper = min(t_paper, time_frames(big, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # both twice,
-    t_low = min(t_low, time_frames(low, rgb, masks, w2c, K, views, st_paper, frames[:3])[0])  # interleaved
+    t_frame, res_p = {k: np.inf for k in models}, []
+    for _ in range(2):  # each precision twice, interleaved, the better kept
+        for name, m in models.items():
+            t, res = time_frames(m, rgb, masks, w2c, K, views, st_paper, frames[:3])
+            t_frame[name], res_p = min(t_frame[name], t), res_p or res
     # fine cells as many as a trained field would query: the default field's share of its grid
     # and the cells it would keep (its occupied share): what any exact extraction must query at the least
     d, cells = report.get("default"), float(np.prod(st.grid.shape))
@@ -139,34 +145,34 @@ def main() -> None:
             query_field(m, feats[m], *cams, rgb.shape[3:1:-1], cells, st.chunk)
         return time.perf_counter() - t0
 
-    t_fine, t_kept, t_enc = ({"float32": np.inf, "bfloat16": np.inf} for _ in range(3))
-    for m, name in ((big, "float32"), (low, "bfloat16")) * 2:  # interleaved, the better kept
-        t_enc[name] = min(t_enc[name], encode_s(m))
-        t_fine[name] = min(t_fine[name], query_s(m, fine))
-        t_kept[name] = min(t_kept[name], query_s(m, kept))
-    t_dense, t_dense_low = query_s(big, pts), query_s(low, pts)
-    report["paper"] = {
+    t_fine, t_kept, t_enc = ({k: np.inf for k in models} for _ in range(3))
+    for _ in range(2):  # interleaved, the better kept
+        for name, m in models.items():
+            t_enc[name] = min(t_enc[name], encode_s(m))
+            t_fine[name] = min(t_fine[name], query_s(m, fine))
+            t_kept[name] = min(t_kept[name], query_s(m, kept))
+    paper: dict = {
         "grid": [n, n, n],
         "model": {"width": 512, "blocks": 5, "combine_block": 3, "views": len(views)},
-        "s_per_frame_hull_and_coarse": round(t_paper, 4),
-        "s_per_frame_hull_and_coarse_bfloat16": round(t_low, 4),
         "queried_per_frame": float(np.mean([r[2]["queried"] for r in res_p])),
         "fine_cells_of_a_trained_field": len(fine),
-        "s_fine_query": round(t_fine["float32"], 4),
-        "s_fine_query_bfloat16": round(t_fine["bfloat16"], 4),
-        "s_per_frame_trained_estimate": round(t_paper + t_fine["float32"], 4),
-        "s_per_frame_trained_estimate_bfloat16": round(t_low + t_fine["bfloat16"], 4),
         # the floor of any exact extraction: the frame encoded and every kept cell queried, nothing else
         "occupied_cells_of_a_trained_field": len(kept),
-        "s_encode": round(t_enc["float32"], 4),
-        "s_encode_bfloat16": round(t_enc["bfloat16"], 4),
-        "s_query_of_the_occupied_cells": round(t_kept["float32"], 4),
-        "s_query_of_the_occupied_cells_bfloat16": round(t_kept["bfloat16"], 4),
-        "s_per_frame_floor": round(t_enc["float32"] + t_kept["float32"], 4),
-        "s_per_frame_floor_bfloat16": round(t_enc["bfloat16"] + t_kept["bfloat16"], 4),
-        "s_dense_query_of_the_grid": round(t_dense, 3),
-        "s_dense_query_of_the_grid_bfloat16": round(t_dense_low, 3),
     }
+    for name, m in models.items():
+        k = "" if name == "float32" else f"_{name}"
+        paper.update({
+            f"s_per_frame_hull_and_coarse{k}": round(t_frame[name], 4),
+            f"s_fine_query{k}": round(t_fine[name], 4),
+            f"s_per_frame_trained_estimate{k}": round(t_frame[name] + t_fine[name], 4),
+            f"s_encode{k}": round(t_enc[name], 4),
+            f"s_query_of_the_occupied_cells{k}": round(t_kept[name], 4),
+            f"s_per_frame_floor{k}": round(t_enc[name] + t_kept[name], 4),
+            f"s_dense_query_of_the_grid{k}": round(query_s(m, pts), 3),
+        })  # fmt: skip
+    if "bfloat16" not in models:
+        paper["bfloat16"] = "not timed: this CPU has no bfloat16 units (torch emulates them, about 100x slower)"
+    report["paper"] = paper
     print(json.dumps(report, indent=2))
 
 

@@ -166,7 +166,7 @@ def aggregate(messages: torch.Tensor, receivers: torch.Tensor, nodes: int) -> to
 
 def receiver_segments(receivers: torch.Tensor, nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The edges' stable order by receiver, and each node's first edge in that order:
-    sums per receiver then run as segment sums (``aggregate_sorted``), 4x faster than
+    sums per receiver then run as segment sums (``aggregate_sorted``), 2.5-5x faster than
     ``index_add_`` here, and each receiver's messages keep their order. On the CPU,
     graphs under 32,768 nodes sort 16-bit keys, which numpy's stable sort radix-sorts
     (0.14 ms against 1.0 ms for int64 keys at 18,000 edges)."""

@@ -27,6 +27,7 @@ from intphys.dynamics.model import (
     aggregate,
     aggregate_naive,
     aggregate_sorted,
+    end_bags,
     gather_ends,
     linear_relu,
     linear_relu_naive,
@@ -34,6 +35,7 @@ from intphys.dynamics.model import (
     relu_,
     rigid_fit,
     rigid_project,
+    stack_ends,
 )
 from intphys.dynamics.rollout import chamfer_per_object, rollout, rollout_follow_shape, rollout_static
 from intphys.dynamics.train import (
@@ -181,11 +183,10 @@ def test_receiver_segments_sort_stably_and_their_sums_are_the_training_sums_bit_
 def test_gather_ends_is_the_split_layer_on_the_node_parts():
     layer, nodes = SplitLinear(5, 0, 6), torch.randn(7, 5)
     rec, snd = torch.randint(0, 7, (30,)), torch.randint(0, 7, (30,))
-    weight = torch.cat([layer.receiver.weight, layer.sender.weight])
-    bias = torch.cat([layer.receiver.bias, torch.zeros(6)])
+    weight, bias = stack_ends(layer.receiver.weight, layer.receiver.bias, layer.sender.weight)
     with torch.no_grad():
-        torch.testing.assert_close(gather_ends(nodes, rec, snd, weight, bias), layer(nodes, rec, snd, None))
-        torch.testing.assert_close(gather_ends(nodes, rec, snd, weight, bias),
+        torch.testing.assert_close(gather_ends(nodes, end_bags(rec, snd), weight, bias), layer(nodes, rec, snd, None))
+        torch.testing.assert_close(gather_ends(nodes, end_bags(rec, snd), weight, bias),
                                    layer.full(torch.cat([nodes[rec], nodes[snd]], 1)))  # fmt: skip
 
 

@@ -98,13 +98,26 @@ def split_linear(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, w_re
     return out
 
 
-def gather_ends(nodes: torch.Tensor, rec: torch.Tensor, snd: torch.Tensor, weight: torch.Tensor,
-                bias: torch.Tensor) -> torch.Tensor:  # fmt: skip
-    """``split_linear``'s node parts without autograd, for ``weight`` [A; B] and ``bias``
-    [b; 0]: one product gives each node's (receiver, sender) parts as rows 2i and 2i + 1,
-    one pass gathers and sums them per edge."""
-    parts = nn.functional.linear(nodes, weight, bias).view(2 * len(nodes), -1)
-    return nn.functional.embedding_bag(torch.stack([rec * 2, snd * 2 + 1], 1), parts, mode="sum")
+def stack_ends(w_rec: torch.Tensor, b_rec: torch.Tensor, w_snd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A split layer's node weights as ``gather_ends`` takes them: [A; B] and [b; 0]."""
+    return torch.cat([w_rec, w_snd]), torch.cat([b_rec, torch.zeros_like(b_rec)])
+
+
+def end_bags(rec: torch.Tensor, snd: torch.Tensor, turns: int = 1) -> torch.Tensor:
+    """(E * turns, 2): the rows of edge e's receiver and sender parts in turn k among
+    ``gather_ends``' node parts, where node i's receiver part in turn k is row
+    (i * turns + k) * 2 and its sender part the next."""
+    slot = torch.arange(turns, device=rec.device)
+    bags = torch.stack([(rec[:, None] * turns + slot) * 2, (snd[:, None] * turns + slot) * 2 + 1], 2)
+    return bags.view(-1, 2)
+
+
+def gather_ends(nodes: torch.Tensor, bags: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``split_linear``'s node parts without autograd, for ``stack_ends``' weights: one
+    product gives each node's (receiver, sender) parts (of each turn, for (N, turns, C)
+    nodes), one pass gathers and sums them per edge (``end_bags``)."""
+    parts = nn.functional.linear(nodes, weight, bias).view(-1, weight.shape[0] // 2)
+    return nn.functional.embedding_bag(bags, parts, mode="sum")
 
 
 PAD_MULTIPLE = 8
@@ -174,7 +187,8 @@ def receiver_segments(receivers: torch.Tensor, nodes: int) -> tuple[torch.Tensor
         order = torch.from_numpy(np.argsort(receivers.numpy().astype(np.int16), kind="stable"))
     else:
         order = torch.argsort(receivers, stable=True)
-    return order, torch.searchsorted(receivers[order], torch.arange(nodes, device=receivers.device))
+    counts = torch.bincount(receivers, minlength=nodes)
+    return order, counts.cumsum(0) - counts
 
 
 def aggregate_sorted(messages: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
@@ -270,8 +284,8 @@ class DynamicsNet(nn.Module):
             return layer.weight.detach().to(dtype), layer.bias.detach().to(dtype)
 
         def split(layer: SplitLinear) -> tuple[torch.Tensor, torch.Tensor]:  # both node parts as one product
-            w = torch.cat([layer.receiver.weight, layer.sender.weight]).detach()
-            b = torch.cat([layer.receiver.bias, torch.zeros_like(layer.receiver.bias)]).detach()
+            rec, snd = layer.receiver, layer.sender
+            w, b = stack_ends(rec.weight.detach(), rec.bias.detach(), snd.weight.detach())
             return w.to(dtype), b.to(dtype)
 
         weights = {
@@ -312,14 +326,10 @@ class DynamicsNet(nn.Module):
         same = ((ri >= 0) & (ri == si)).to(f32)[:, None]
         e = torch.cat([torch.einsum("ec,kdc->ekd", rel, rots),
                        torch.cat([dist, etype, same], 1)[:, None].expand(e_count, turns, -1)], 2)  # fmt: skip
-        # row (i * T + k) * 2 of a gather's node parts is node i's receiver part in turn k, the next its sender part
-        slot = torch.arange(turns, device=rec.device)
-        bag = torch.stack([(rec[:, None] * turns + slot) * 2, (snd[:, None] * turns + slot) * 2 + 1], 2)
-        bag = bag.view(e_count * turns, 2)
+        bags = end_bags(rec, snd, turns)
 
         def gather(wb: tuple[torch.Tensor, torch.Tensor], x: torch.Tensor) -> torch.Tensor:  # (N, T, C) -> (E*T, hid)
-            parts = nn.functional.linear(x.to(dt), *wb).view(n * turns * 2, hid)
-            return nn.functional.embedding_bag(bag, parts, mode="sum")
+            return gather_ends(x.to(dt), bags, *wb)
 
         def aggregate_turns(m: torch.Tensor) -> torch.Tensor:  # (E * T, hid) -> (N, T, hid), float32
             return aggregate_sorted(m.view(e_count, turns * hid), offsets).to(f32).view(n, turns, hid)
@@ -375,20 +385,19 @@ class DynamicsNet(nn.Module):
         order, offsets = receiver_segments(g.receivers, g.nodes)
         g = dataclasses.replace(g, receivers=g.receivers[order], senders=g.senders[order])
         v, e = self.node_features(g), self.edge_features(g)
-        rec, snd = g.receivers, g.senders
-        w = self.padded_weights()
+        bags, w = end_bags(g.receivers, g.senders), self.padded_weights()
 
         def layers(x: torch.Tensor, wbs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
             for weight, bias in wbs:  # each followed by a ReLU
                 x = linear_relu(x, weight, bias)
             return x
 
-        g_e = gather_ends(v, rec, snd, *w["edge_in"]).addmm_(e, w["edge_in_edge"].T).relu_()
+        g_e = gather_ends(v, bags, *w["edge_in"]).addmm_(e, w["edge_in_edge"].T).relu_()
         g_e = layers(g_e, w["edge_rest"])
         h = layers(torch.cat([v, aggregate_sorted(g_e, offsets)], 1), w["node"])
         g_l = g_e
         for _ in range(self.steps):
-            g_l = gather_ends(h, rec, snd, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
+            g_l = gather_ends(h, bags, *w["prop_edge"]).addmm_(g_l, w["prop_edge_self"].T).relu_()
             h = layers(torch.cat([h, aggregate_sorted(g_l, offsets)], 1), w["prop_node"]) + h  # residual, as DPI-Net
         # the object nodes only, as turned_displacement: the shapes take their known step (_predict)
         objects = torch.nonzero(g.cls != SHAPE_CLASS).squeeze(1)
@@ -413,7 +422,7 @@ class DynamicsNet(nn.Module):
 
         def ends(layer: SplitLinear, segments: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
             (w_rec, b_rec), (w_snd, _) = pad(layer.receiver, segments), pad(layer.sender, segments)
-            return torch.cat([w_rec, w_snd]), torch.cat([b_rec, torch.zeros_like(b_rec)])  # for gather_ends
+            return stack_ends(w_rec, b_rec, w_snd)
 
         return {
             "edge_in": ends(self.edge_in, [(node_in, node_in)]),

@@ -408,7 +408,12 @@ def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: d
                    f"{', '.join(held) if held else 'neither split'}{intervals}.")  # fmt: skip
     if wide is not None:
         held = [w for w, v in ok["wide_pusher_beats_trivial"].items() if v]
+        lost = [w for w in wide if w not in held]
+
+        def names(ws: list[str]) -> str:
+            return ", ".join(w[1:] + "x" for w in ws)
+
         out.append(f"- *Reasonable predictions with a wider pusher*: the model beats both trivial predictors at "
-                   f"{', '.join(w[1:] + 'x' for w in held) if held else 'no width'} of "
-                   f"{', '.join(w[1:] + 'x' for w in wide)}.")  # fmt: skip
+                   f"{len(held)} of {len(wide)} widths" + (f" ({names(held)})" if held else "")
+                   + (f"; not at {names(lost)}." if lost else "."))  # fmt: skip
     return out

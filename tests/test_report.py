@@ -6,7 +6,17 @@ import numpy as np
 
 from intphys.config import SCENES
 from intphys.dynamics.evaluate import write_curves_csv
-from intphys.report import ablation_table, claims, higher, lower, read_curves, rollout_table, table1, wide_table
+from intphys.report import (
+    ablation_table,
+    claims,
+    claims_text,
+    higher,
+    lower,
+    read_curves,
+    rollout_table,
+    table1,
+    wide_table,
+)
 
 
 def test_curves_csv_round_trip_keeps_missing_values(tmp_path):
@@ -65,6 +75,9 @@ def test_tables_and_claims_on_hand_made_metrics():
     assert not ok["rollout"]["FluidCubeShake/ood"]["beats_trivial"] and ok["rollout"]["FluidPour/ind"]["beats_trivial"]
     assert ok["spacing_loss_helps"] == {"ind": True, "ood": False}
     assert ok["wide_pusher_beats_trivial"] == {"w2": True, "w5": False}
+    text = claims_text(t1, roll, abl, wide, ok, None)
+    assert "- *Reasonable predictions with a wider pusher*: the model beats both trivial predictors at 1 of 2 " \
+           "widths (2x); not at 5x." in text  # fmt: skip
 
 
 def dyn_of(v: float) -> dict:

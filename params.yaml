@@ -266,7 +266,7 @@ dynamics:
   rollout_dtype:                    # precision of the rollouts' products (bfloat16: steps 1.1-3x faster where
     FluidPour: {tiny: float32, default: float32, paper: float32}  #   the CPU has AMX, the same Chamfer to 3 digits,
     FluidCubeShake: {tiny: auto, default: auto, paper: float32}   #   README; auto: as perception's compute_dtype,
-    GranularPush: {tiny: auto, default: auto, paper: float32}     #   for dynamics.device); training float32
+    GranularPush: {tiny: auto, default: auto, paper: float32}     #   for the CPU, where rollouts run); training float32
   domain_clamp: true                # rollouts keep object points inside the simulation box (the table top and
                                     #   walls); rollouts only, training unchanged (README)
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);

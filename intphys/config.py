@@ -1161,8 +1161,9 @@ def load_params(path: str | Path = "params.yaml") -> Params:
 
 def resolve_auto_dtypes(p: Params, native: Callable[[str], bool] | None = None) -> Params:
     """``p`` with every ``auto`` precision replaced by bfloat16 or float32, as ``native``
-    (default ``intphys.runtime.native_bfloat16``) says of the device of its section, and
-    each replaced key named in ``resolved``. Resolved once, here, so that every stage on a
+    (default ``intphys.runtime.native_bfloat16``) says of the device of its section (for
+    ``dynamics.rollout_dtype`` the CPU, where the stages roll out), and each replaced key
+    named in ``resolved``. Resolved once, here, so that every stage on a
     machine (training, extraction, the baselines, the report) sees the same precision, and
     a checkpoint records the one it was trained in."""
     from intphys.runtime import native_bfloat16, torch_device
@@ -1185,8 +1186,8 @@ def resolve_auto_dtypes(p: Params, native: Callable[[str], bool] | None = None) 
     table = {scene: dict(row) for scene, row in p.dynamics.rollout_dtype.items()}
     for scene, row in table.items():
         for scale, value in row.items():
-            if value == "auto":
-                row[scale] = pick(p.dynamics.device)
+            if value == "auto":  # for the CPU whatever dynamics.device is: the stages roll out there
+                row[scale] = pick("cpu")
                 resolved.append(f"dynamics.rollout_dtype.{scene}.{scale}: {row[scale]}")
     if not resolved:
         return p

@@ -57,7 +57,8 @@ def native_bfloat16(device: str = "cpu") -> bool:
     import torch
 
     if device == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        # without including_emulation=False a pre-Ampere GPU (V100, T4) answers yes and emulates it
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):  # torch's own, where it has them
         f = getattr(torch.cpu, probe, None)
         if f is not None and f():

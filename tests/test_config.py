@@ -830,6 +830,20 @@ def test_auto_precisions_resolve_by_the_device_and_are_named(native, dtype):
     assert resolve_auto_dtypes(explicit, native=lambda d: pytest.fail("asked with nothing to resolve")) is explicit
 
 
+def test_auto_rollout_precision_is_the_cpus_whatever_the_dynamics_device():
+    """The stages roll out on the CPU (the model moved there after training), so a GPU
+    with bfloat16 must not pick it for a CPU that would emulate it."""
+    from intphys.config import resolve_auto_dtypes
+
+    raw = _raw_params()
+    on_gpu = dataclasses.replace(raw, perception=dataclasses.replace(raw.perception, device="cuda"),
+                                 dynamics=dataclasses.replace(raw.dynamics, device="cuda"))  # fmt: skip
+    p = resolve_auto_dtypes(on_gpu, native=lambda device: device == "cuda")
+    assert p.perception.sizes["default"].compute_dtype == "bfloat16"  # trained on the GPU
+    assert p.dynamics.rollout_dtype["GranularPush"]["default"] == "float32"
+    assert "dynamics.rollout_dtype.GranularPush.default: float32" in p.resolved
+
+
 def test_load_params_resolves_auto_with_this_machines_probe(monkeypatch):
     import intphys.runtime as runtime
 

@@ -270,6 +270,20 @@ def test_changed_config_refuses_to_resume_naming_the_keys(synthetic, tmp_path):
     assert make_trainer(path, p, tmp_path / "c.pt", steps=9).resume()  # more steps: a resume
 
 
+def test_a_checkpoint_of_another_devices_sampler_refuses_to_resume_restoring_nothing():
+    """A CUDA generator's state is 16 bytes, a CPU one's 5,056: the config leaves the
+    device out, so the refusal must come from the states themselves, before any is set."""
+    from intphys.perception.train import rng_state, set_rng_state
+
+    rng, gen = np.random.default_rng(1), torch.Generator().manual_seed(1)
+    state = rng_state(np.random.default_rng(2), torch.Generator().manual_seed(2))
+    state["torch_sampler"] = torch.zeros(16, dtype=torch.uint8)  # as a CUDA generator's
+    before = rng.bit_generator.state, gen.get_state()
+    with pytest.raises(TrainingError, match=r"another device \(16-byte state, 5056 bytes on cpu\)"):
+        set_rng_state(state, rng, gen)
+    assert rng.bit_generator.state == before[0] and torch.equal(gen.get_state(), before[1])
+
+
 def test_non_finite_loss_stops_with_the_step_and_term_and_keeps_the_last_checkpoint(synthetic, tmp_path, monkeypatch):
     path, p = synthetic
     tr = make_trainer(path, p, tmp_path / "n.pt")

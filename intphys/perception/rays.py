@@ -131,6 +131,7 @@ def render_rays(
     values = torch.cat([rgb.reshape(b, r, s, 3), torch.softmax(logits, -1).reshape(b, r, s, N_LABELS)], -1)
     out, w, trans = composite(sigma.reshape(b, r, s), values, t, far)
     colour = out[..., :3] + trans[..., None] * torch.sigmoid(model.background)
-    probs = out[..., 3:] + trans[..., None] * torch.nn.functional.one_hot(torch.tensor(0), N_LABELS).to(out)
+    background = torch.nn.functional.one_hot(torch.tensor(0, device=out.device), N_LABELS).to(out)
+    probs = out[..., 3:] + trans[..., None] * background
     depth = (w * t).sum(-1) + trans * far
     return {"rgb": colour, "labels": probs, "depth": depth, "transmittance": trans}

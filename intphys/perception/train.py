@@ -149,12 +149,21 @@ def rng_state(rng: np.random.Generator, gen: torch.Generator) -> dict:
 
 
 def set_rng_state(state: dict, rng: np.random.Generator, gen: torch.Generator) -> None:
+    """Restore ``rng_state``'s states; a sampler state of another device is refused
+    before anything is restored: the config leaves the device out (it changes speed on one
+    machine), but a CUDA generator's state is not a CPU one's, and the same run resumed on
+    another device would draw other rays."""
+    saved, here = state["torch_sampler"], gen.get_state()
+    if saved.numel() != here.numel():
+        raise TrainingError(f"the checkpoint's ray sampler is of another device ({saved.numel()}-byte state, "
+                            f"{here.numel()} bytes on {gen.device}): resume it on the device it was trained "
+                            "on, or delete it to train from scratch")  # fmt: skip
     rng.bit_generator.state = state["numpy"]
-    gen.set_state(state["torch_sampler"])
+    gen.set_state(saved)
     torch.set_rng_state(state["torch"])
     random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    if "cuda" in state and torch.cuda.is_available():  # as many GPUs as this machine has
+        torch.cuda.set_rng_state_all(state["cuda"][: torch.cuda.device_count()])
 
 
 def load_matching(path: Path, config: dict, data: dict[str, str] | None = None) -> dict:

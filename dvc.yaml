@@ -233,6 +233,89 @@ stages:
           cache: false
           persist: true
 
+  train_upper_bound:  # the correspondence upper bound (DPI-Net's setting), for the scenes in upper_bound.scenes only
+    foreach: ${upper_bound.scenes}
+    do:
+      cmd: >-
+        python stages/train_dynamics.py --scene ${item} --supervision particles --params params.yaml
+        --points data/points/${item}.zarr --sim data/sim/${item}.zarr --render data/render/${item}.zarr
+        --checkpoint models/upper_bound/${item}.pt --rollouts data/upper_bound/${item}.zarr
+        --metrics metrics/upper_bound/${item}.json --plots plots/upper_bound/${item} --live dvclive/upper_bound/${item}
+      deps:
+        - stages/train_dynamics.py
+        - intphys/runtime.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/io
+        - intphys/dynamics
+        - intphys/metrics
+        - intphys/perception
+        - intphys/points
+        - intphys/render
+        - data/points/${item}.zarr
+        - data/sim/${item}.zarr
+        - data/render/${item}.zarr
+      params:
+        - scale
+        - seed
+        - points.min_points
+        - dynamics
+      outs:
+        - models/upper_bound/${item}.pt:
+            persist: true
+        - data/upper_bound/${item}.zarr
+        - plots/upper_bound/${item}/chamfer_ind.csv:
+            cache: false
+        - plots/upper_bound/${item}/chamfer_ood.csv:
+            cache: false
+      metrics:
+        - metrics/upper_bound/${item}.json:
+            cache: false
+      plots:
+        - plots/upper_bound/${item}/rollout.gif:
+            cache: false
+        - dvclive/upper_bound/${item}/plots/metrics:
+            x: step
+            cache: false
+            persist: true
+
+  upper_bound_report:  # ours against the upper bound, for the scenes in upper_bound.scenes only
+    foreach: ${upper_bound.scenes}
+    do:
+      cmd: >-
+        python stages/upper_bound.py --scene ${item} --params params.yaml --ours metrics/dynamics/${item}.json
+        --upper metrics/upper_bound/${item}.json --ours-curves plots/dynamics/${item}
+        --upper-curves plots/upper_bound/${item} --report reports/upper_bound/${item}.md
+      deps:
+        - stages/upper_bound.py
+        - intphys/runtime.py
+        - intphys/__init__.py
+        - intphys/cli.py
+        - intphys/config.py
+        - intphys/labels.py
+        - intphys/report.py
+        - intphys/metrics
+        - intphys/io
+        - intphys/perception
+        - intphys/points
+        - intphys/render
+        - metrics/dynamics/${item}.json
+        - metrics/upper_bound/${item}.json
+        - plots/dynamics/${item}/chamfer_ind.csv
+        - plots/dynamics/${item}/chamfer_ood.csv
+        - plots/upper_bound/${item}/chamfer_ind.csv
+        - plots/upper_bound/${item}/chamfer_ood.csv
+      params:
+        - scale
+        - seed
+      outs:
+        - reports/upper_bound/${item}.md:
+            cache: false
+        - reports/upper_bound/${item}.png:
+            cache: false
+
   wide_pusher:  # the paper's wider-pusher test on GranularPush
     cmd: >-
       python stages/wide_pusher.py --params params.yaml --render data/render/GranularPush.zarr

@@ -313,3 +313,8 @@ evaluate:
     trajectories: {tiny: 1, default: 4, paper: 20}
   gif_fps: 10.0
   gif_trajectory: 0
+
+upper_bound:                        # the correspondence upper bound (DPI-Net's setting: the simulator's particles,
+  scenes: []                        #   tracked, MSE loss) trained beside ours for these scenes, each compared with
+                                    #   ours in reports/upper_bound/<Scene>.md; [] : none (each costs a dynamics
+                                    #   training: 13-50 min a scene at the default scale, README)

@@ -860,6 +860,22 @@ class EvaluateParams:
 
 
 @dataclass(frozen=True)
+class UpperBoundParams:
+    """The correspondence upper bound: the dynamics module trained on the simulator's
+    particles, tracked, with an MSE loss (DPI-Net's setting, ``dynamics.supervision:
+    particles``), beside ours, for the scenes listed: the ``train_upper_bound@<Scene>``
+    and ``upper_bound_report@<Scene>`` stages exist for those only (none by default: each
+    costs a dynamics training)."""
+
+    scenes: tuple[SceneName, ...]
+
+    def _validate(self, key: str) -> None:
+        twice = sorted({s for s in self.scenes if self.scenes.count(s) > 1})
+        if twice:
+            raise ConfigError(f"{key}.scenes: {', '.join(twice)} listed twice")
+
+
+@dataclass(frozen=True)
 class Params:
     """The whole params file; stages read ``scale_params`` and their own section."""
 
@@ -876,6 +892,7 @@ class Params:
     dynamics: DynamicsParams
     baselines: BaselinesParams
     evaluate: EvaluateParams
+    upper_bound: UpperBoundParams
     source: str = field(default="params.yaml", compare=False)
     resolved: tuple[str, ...] = field(default=(), compare=False)
     """The dotted keys whose ``auto`` precision ``load_params`` resolved, each with its value."""

@@ -417,3 +417,48 @@ def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: d
                    f"{len(held)} of {len(wide)} widths" + (f" ({names(held)})" if held else "")
                    + (f"; not at {names(lost)}." if lost else "."))  # fmt: skip
     return out
+
+
+# --- the correspondence upper bound ---------------------------------------------------
+UPPER_ROWS = (("ours", "ours: extracted points, no correspondence"),
+              ("upper", "upper bound: the particles, tracked"),
+              ("static_points", "static, from the extracted points"),
+              ("static_particles", "static, from the particles"))  # fmt: skip
+
+
+def upper_bound_table(ours: dict, upper: dict) -> dict:
+    """Per split, the horizon-mean Chamfer to the particles of ours (``metrics/dynamics``)
+    and of the upper bound (``metrics/upper_bound``, trained on the tracked particles),
+    each beside "nothing moves" from its own start, and the two paired trajectory by
+    trajectory (ours over the upper bound: how much the missing correspondence and
+    perception cost)."""
+    out: dict = {}
+    for x in SPLITS:
+        a, b = ours.get(x, {}), upper.get(x, {})
+        out[x] = {"ours": _get(a, "model", "truth", "chamfer_mean"), "upper": _get(b, "model", "truth", "chamfer_mean"),
+                  "static_points": _get(a, "static", "truth", "chamfer_mean"),
+                  "static_particles": _get(b, "static", "truth", "chamfer_mean"),
+                  "ours_over_upper": compare(a, "model", b, "model")}  # fmt: skip
+    return out
+
+
+def upper_bound_report(scene: str, p: Params, table: dict, figure: str) -> str:
+    """reports/upper_bound/<Scene>.md: ours against the correspondence upper bound
+    (``upper_bound_table``), the curves' PNG named ``figure``."""
+    L = [f"# {scene}: ours against the correspondence upper bound", "",
+         f"Written by `upper_bound_report@{scene}` from `metrics/dynamics/{scene}.json` (ours, the paper's setting: "
+         f"the extracted points, Chamfer and spacing losses, no correspondence) and `metrics/upper_bound/{scene}.json`"
+         f" (DPI-Net's setting: the simulator's particles, subsampled per object by farthest point sampling on the "
+         f"first frame to the mean extracted count and tracked, an MSE loss); scale **{p.scale}**, seed {p.seed}, "
+         f"params from `{p.source}`, the same dynamics params otherwise. The upper bound starts from the true "
+         "particles and so also has a perfect perception. Horizon-mean Chamfer distance L_c to the simulator's "
+         "particles (scene units², lower is better) over the same test trajectories.", "",
+         "| split | " + " | ".join(name for _, name in UPPER_ROWS) + " | ours / upper bound, paired |",
+         "|---|" + "---|" * (len(UPPER_ROWS) + 1)]  # fmt: skip
+    for x in SPLITS:
+        r = table[x]
+        L.append(f"| {SPLIT_NAMES[x]} | " + " | ".join(_fmt(r[k], 4) for k, _ in UPPER_ROWS)
+                 + f" | {_paired(r['ours_over_upper'])} |")  # fmt: skip
+    L += ["", "The paired column: the ratio of the two means, its 95% bootstrap interval over the trajectories and "
+          "the trajectories on which ours is lower.", "", f"![chamfer]({figure})", ""]  # fmt: skip
+    return "\n".join(L)

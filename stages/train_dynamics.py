@@ -7,6 +7,7 @@ curves, the rollouts' store and a GIF."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import shutil
 import sys
@@ -47,9 +48,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--live", required=True, help="dvclive folder of the training curves")
     ap.add_argument("--ablation", choices=["no_spacing"], help="no_spacing: train without the spacing loss "
                     "(sigma = 0), the paper's ablation; other outputs, same params")  # fmt: skip
+    ap.add_argument("--supervision", choices=["points", "particles"], help="instead of dynamics.supervision: "
+                    "particles trains the correspondence upper bound (DPI-Net's setting); other outputs, same params "
+                    "otherwise")  # fmt: skip
     args = ap.parse_args(argv)
     setup_logging()
     p = load_or_exit(args.params)
+    if args.supervision is not None:
+        p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, supervision=args.supervision))
     points = open_input_or_exit(open_points, args.points, args.scene, p.scale, "extract_points")
     sim = open_input_or_exit(open_sim, args.sim, args.scene, p.scale, "simulate")
     render = open_input_or_exit(open_render, args.render, args.scene, p.scale, "render")

@@ -442,6 +442,8 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
     ("dotted", "value", "expected"),
     [
         ("simulate.workers", 0, "simulate.workers: expected a number > 0, got 0"),
+        ("upper_bound.scenes", ["GranularPush", "FluidPour", "GranularPush"],
+         "upper_bound.scenes: GranularPush listed twice"),
         ("simulate.threads_per_worker", -1, "simulate.threads_per_worker: expected a number > 0, got -1"),
         (
             "scales.tiny.trajectories_per_setting",

@@ -18,6 +18,8 @@ from .conftest import REPO, dvc
 STAGES = ["simulate", "render", "train_perception", "extract_points", "train_dynamics", "train_baselines"]
 # single stages: their script
 SINGLE = {"train_dynamics_ablation": "train_dynamics", "wide_pusher": "wide_pusher", "evaluate": "evaluate"}
+# per-scene stages of another script, generated for the scenes a params list names (none by default)
+OPTIONAL = {"train_upper_bound": "train_dynamics", "upper_bound_report": "upper_bound"}
 
 
 def intphys_imports(path: Path, seen: set[Path] | None = None) -> set[Path]:
@@ -50,8 +52,9 @@ def test_stage_deps_cover_their_imports():
         assert script in deps
         for f in intphys_imports(script):
             assert any(f == d or d in f.parents for d in deps), f"{stage}: deps miss {f.relative_to(REPO)}"
-    for stage, name in SINGLE.items():
-        deps = [REPO / d for d in dvc["stages"][stage]["deps"]]
+    for stage, name in [*SINGLE.items(), *OPTIONAL.items()]:
+        entry = dvc["stages"][stage]
+        deps = [REPO / d.replace("${item}", "FluidPour") for d in entry.get("do", entry)["deps"]]
         script = REPO / "stages" / f"{name}.py"
         assert script in deps
         for f in intphys_imports(script):
@@ -237,3 +240,32 @@ def test_second_repro_reruns_nothing(tiny_repo):
     assert "Running stage" not in res.stdout
     status = dvc(tiny_repo, "status")
     assert "up to date" in status.stdout
+
+
+def test_the_upper_bound_stages_exist_only_for_the_scenes_listed(tiny_repo):
+    """With upper_bound.scenes empty (the default) the pipeline has no upper-bound stage;
+    naming a scene adds its training on the tracked particles and its report, and
+    nothing else reruns."""
+    import math
+
+    params = tiny_repo / "params.yaml"
+    text = params.read_text()
+    assert "\n  scenes: []" in text
+    assert "upper_bound" not in dvc(tiny_repo, "stage", "list").stdout
+    try:
+        params.write_text(text.replace("\n  scenes: []", "\n  scenes: [FluidCubeShake]"))
+        res = dvc(tiny_repo, "repro")
+        ran = sorted(line.split("'")[1] for line in res.stdout.splitlines() if line.startswith("Running stage"))
+        assert ran == ["train_upper_bound@FluidCubeShake", "upper_bound_report@FluidCubeShake"]
+        m = json.loads((tiny_repo / "metrics" / "upper_bound" / "FluidCubeShake.json").read_text())
+        assert m["train"]["supervision"] == "particles" and m["train"]["steps"] > 0
+        for split in ("ind", "ood"):
+            v = m[split]["model"]["truth"]["chamfer_mean"]
+            assert math.isfinite(v) and v >= 0
+        report = (tiny_repo / "reports" / "upper_bound" / "FluidCubeShake.md").read_text()
+        assert "| InD | " in report and "| OoD | " in report and "nan" not in report
+        assert (tiny_repo / "reports" / "upper_bound" / "FluidCubeShake.png").stat().st_size > 0
+        assert "up to date" in dvc(tiny_repo, "status").stdout
+    finally:
+        params.write_text(text)
+

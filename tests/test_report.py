@@ -15,6 +15,8 @@ from intphys.report import (
     read_curves,
     rollout_table,
     table1,
+    upper_bound_report,
+    upper_bound_table,
     wide_table,
 )
 
@@ -219,3 +221,30 @@ def test_the_report_names_a_precision_this_machine_resolved_from_auto():
     explicit = dataclasses.replace(explicit, resolved=())
     md = render_report(explicit, t1, roll, None, None, claims(t1, roll, None, None), {}, [])
     assert "resolved on this machine" not in md and "in float32 (`perception.sizes.default.compute_dtype`)." in md
+
+
+def test_the_upper_bound_table_pairs_ours_with_the_upper_bound_by_trajectory():
+    from intphys.config import load_params
+
+    from .conftest import REPO
+
+    def summary(model: list[float], static: float, ids: list[str]) -> dict:
+        return {"trajectory_ids": ids,
+                "model": {"truth": {"chamfer_mean": float(np.mean(model)), "per_trajectory": model}},
+                "static": {"truth": {"chamfer_mean": static, "per_trajectory": [static] * len(model)}}}  # fmt: skip
+
+    ids = ["000001", "000004", "000007"]
+    ours = {"ind": summary([0.2, 0.4, 0.6], 0.9, ids), "ood": summary([0.3, 0.3, 0.3], 0.8, ids)}
+    # the upper bound lists its trajectories in another order: the pairs follow the ids
+    upper = {"ind": summary([0.3, 0.1, 0.2], 0.7, [ids[2], ids[0], ids[1]]), "ood": summary([0.1, 0.1, 0.1], 0.6, ids)}
+    t = upper_bound_table(ours, upper)
+    expected = {"ours": 0.4, "upper": 0.2, "static_points": 0.9, "static_particles": 0.7}
+    assert all(abs(t["ind"][k] - v) < 1e-12 for k, v in expected.items())
+    assert abs(t["ind"]["ours_over_upper"]["ratio"] - 2.0) < 1e-12  # 1.2 / 0.6, paired or not
+    c = t["ood"]["ours_over_upper"]
+    assert abs(c["ratio"] - 3.0) < 1e-12 and c["low"] == c["high"] and c["wins"] == 0 and c["trajectories"] == 3
+    md = upper_bound_report("FluidPour", load_params(REPO / "params.yaml"), t, "FluidPour.png")
+    assert "| InD | 0.4000 | 0.2000 | 0.9000 | 0.7000 | 2.000 [" in md
+    assert "| OoD | 0.3000 | 0.1000 | 0.8000 | 0.6000 | 3.000 [3.000, 3.000], 0/3 |" in md
+    assert "![chamfer](FluidPour.png)" in md
+

@@ -54,6 +54,15 @@ def write_json(path: str | Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def read_json_or_exit(path: str | Path) -> Any:
+    """An upstream stage's JSON; a missing one is logged and the stage exits 2."""
+    path = Path(path)
+    if not path.is_file():
+        log.error("%s: missing; run the stage that writes it first", path)
+        raise SystemExit(2)
+    return json.loads(path.read_text())
+
+
 def open_input_or_exit(opener: Callable[..., Any], path: str | Path, scene: str, scale: str, made_by: str) -> Any:
     """An upstream stage's store, opened with ``opener(path, scene)``; one that is
     missing, incomplete, of another scene or made at another scale is logged and the

@@ -6,7 +6,6 @@ tables as metrics/evaluate.json."""
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -14,7 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from intphys.cli import load_or_exit, open_input_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import load_or_exit, open_input_or_exit, read_json_or_exit, setup_logging, write_json  # noqa: E402
 from intphys.config import SCENES  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
 from intphys.points.run import true_labels  # noqa: E402
@@ -38,13 +37,6 @@ from intphys.report import (  # noqa: E402
 log = logging.getLogger("evaluate")
 
 
-def read_json(path: Path) -> dict:
-    if not path.is_file():
-        log.error("%s: missing; run the stage that writes it first", path)
-        raise SystemExit(2)
-    return json.loads(path.read_text())
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--params", default="params.yaml")
@@ -56,11 +48,11 @@ def main(argv: list[str] | None = None) -> None:
     p = load_or_exit(args.params)
     root = Path(args.root)
     m = root / "metrics"
-    perception = {s: read_json(m / "perception" / f"{s}.json") for s in SCENES}
-    baselines = {s: read_json(m / "baselines" / f"{s}.json") for s in SCENES}
-    dynamics = {s: read_json(m / "dynamics" / f"{s}.json") for s in SCENES}
-    ablation = read_json(m / "ablation" / "GranularPush_no_spacing.json")
-    wide_m = read_json(m / "wide_pusher.json")
+    perception = {s: read_json_or_exit(m / "perception" / f"{s}.json") for s in SCENES}
+    baselines = {s: read_json_or_exit(m / "baselines" / f"{s}.json") for s in SCENES}
+    dynamics = {s: read_json_or_exit(m / "dynamics" / f"{s}.json") for s in SCENES}
+    ablation = read_json_or_exit(m / "ablation" / "GranularPush_no_spacing.json")
+    wide_m = read_json_or_exit(m / "wide_pusher.json")
     stores = {}
     for s in SCENES:  # checked before any work
         stores[s] = (open_input_or_exit(open_sim, root / "data" / "sim" / f"{s}.zarr", s, p.scale, "simulate"),

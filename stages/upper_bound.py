@@ -6,7 +6,6 @@ their curves, in reports/upper_bound/<Scene>.md and a PNG beside it."""
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -14,18 +13,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from intphys.cli import load_or_exit, setup_logging  # noqa: E402
+from intphys.cli import load_or_exit, read_json_or_exit, setup_logging  # noqa: E402
 from intphys.config import SCENES  # noqa: E402
 from intphys.report import SPLIT_NAMES, SPLITS, plot_curves, read_curves, upper_bound_report, upper_bound_table  # noqa: E402
 
 log = logging.getLogger("upper_bound")
-
-
-def read_json(path: Path) -> dict:
-    if not path.is_file():
-        log.error("%s: missing; run the stage that writes it first", path)
-        raise SystemExit(2)
-    return json.loads(path.read_text())
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -40,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     setup_logging()
     p = load_or_exit(args.params)
-    ours, upper = read_json(Path(args.ours)), read_json(Path(args.upper))
+    ours, upper = read_json_or_exit(Path(args.ours)), read_json_or_exit(Path(args.upper))
     supervision = (ours.get("train", {}).get("supervision"), upper.get("train", {}).get("supervision"))
     if supervision != ("points", "particles"):
         log.error("%s and %s: trained with supervision %s and %s; expected points (ours) and particles (the upper "

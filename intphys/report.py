@@ -182,8 +182,10 @@ def _save(fig, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def plot_curves(path: Path, title: str, panels: list[tuple[str, dict[str, np.ndarray]]], ylabel: str) -> None:
-    """One panel per (name, {label: curve}), curves against the rollout step."""
+def plot_curves(path: Path, title: str, panels: list[tuple[str, dict[str, np.ndarray]]], ylabel: str,
+                log: bool = False) -> None:  # fmt: skip
+    """One panel per (name, {label: curve}), curves against the rollout step (``log``: on
+    a log axis, for curves an order of magnitude apart)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -196,6 +198,8 @@ def plot_curves(path: Path, title: str, panels: list[tuple[str, dict[str, np.nda
         ax.set_title(name)
         ax.set_xlabel("rollout step")
         ax.set_ylabel(ylabel)
+        if log:
+            ax.set_yscale("log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title)

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> None:
         (SPLIT_NAMES[x], {"ours (no correspondence)": curves["ours", x]["model_truth"],
                           "upper bound (tracked particles)": curves["upper", x]["model_truth"],
                           "static, from the extracted points": curves["ours", x]["static_truth"]})
-        for x in SPLITS], "L_c")  # fmt: skip
+        for x in SPLITS], "L_c", log=True)  # fmt: skip
     text = upper_bound_report(args.scene, p, upper_bound_table(ours, upper), figure.name)
     tmp = report.with_name(f".{report.name}.tmp-{os.getpid()}")
     tmp.write_text(text)

@@ -273,6 +273,8 @@ dynamics:
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)
     GranularPush: {tiny: none, default: none, paper: none}
+  particle_noise: {tiny: 0.005, default: 0.005, paper: 0.003}  # supervision: particles only: a random walk of
+                                    #   this std on each window's first positions and history (GNS's noise)
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:

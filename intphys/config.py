@@ -735,12 +735,20 @@ class DynamicsParams:
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the
     nearest shape point, which the network then corrects (and sees as an input)."""
+    particle_noise: dict[ScaleName, float]
+    """With ``supervision: particles`` only: the std (scene units) of the random walk added
+    to each training window's first positions and displacement history (GNS's training
+    noise), so the model learns to correct the errors its own open-loop predictions feed
+    back through the history; 0: none. The extracted points carry no history."""
     lr_factor: float
     lr_patience: int
     sizes: dict[ScaleName, DynamicsSizeParams]
     preview: DynamicsPreviewParams
 
     def _validate(self, key: str) -> None:
+        _require(self.particle_noise, typing.get_args(ScaleName), f"{key}.particle_noise")
+        for scale, v in self.particle_noise.items():
+            _non_negative(v, f"{key}.particle_noise.{scale}")
         for name in ("threads", "history", "hidden", "propagation_steps", "rollout_steps", "lr_patience"):
             _positive(getattr(self, name), f"{key}.{name}")
         if self.spacing_weight < 0:

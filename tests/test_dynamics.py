@@ -742,3 +742,62 @@ def test_linear_relu_takes_the_plain_product_where_the_cpu_has_no_bfloat16_units
     low = linear_relu(x.bfloat16(), w.bfloat16(), b.bfloat16())
     assert not calls and low.dtype == torch.bfloat16
     torch.testing.assert_close(low.float(), linear_relu_naive(x, w, b), atol=0.05, rtol=0.02)
+
+
+def test_training_noise_is_a_random_walk_whose_history_stays_the_tracks_differences():
+    from intphys.dynamics.train import PointState, noisy_state
+
+    gen = torch.Generator().manual_seed(3)
+    n, h = 20000, 3
+    track = torch.randn(h + 1, n, 3)  # oldest first
+    hist = torch.stack([track[h - k] - track[h - k - 1] for k in range(h)], 1)  # [:, 0] the newest step
+    s = noisy_state(PointState(track[h].clone(), np.zeros(n, np.uint8), hist.clone()), 0.01, gen)
+    d_pos = s.pos - track[h]
+    d_hist = s.history - hist
+    torch.testing.assert_close(d_pos, d_hist.sum(1))  # the noisy history is the noisy track's differences
+    assert abs(float(d_pos.std()) - 0.01) < 2e-4  # std at the last step
+    assert abs(float(d_hist.std()) - 0.01 / np.sqrt(h)) < 2e-4
+
+
+def test_the_training_noise_reaches_only_the_particles_training_config():
+    import dataclasses as dc
+
+    from intphys.config import load_params
+    from intphys.dynamics.train import training_config
+
+    from .conftest import REPO
+
+    p = load_params(REPO / "params.yaml")
+    assert "particle_noise" not in training_config(p, "FluidPour")["dynamics"]  # ours' checkpoints stay valid
+    q = dc.replace(p, dynamics=dc.replace(p.dynamics, supervision="particles"))
+    assert training_config(q, "FluidPour")["dynamics"]["particle_noise"] == p.dynamics.particle_noise[p.scale]
+
+
+def test_the_upper_bound_with_training_noise_resumes_to_the_same_weights(params, tmp_path):
+    """The noise is drawn from the trainer's generator, whose state the checkpoint keeps."""
+
+    def tracked(seed: int):
+        ep = toy_episode(frames=6, seed=seed, resample=False)
+        ep.truth, ep.truth_labels = np.stack([f[0] for f in ep.frames]), ep.frames[0][1]
+        return tracked_particles(ep, min_points=4)
+
+    ep, val = tracked(0), tracked(1)
+    p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                     batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
+    p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, supervision="particles"))
+    assert p.dynamics.particle_noise["tiny"] > 0
+    full = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "a.pt")
+    full.run()
+    first = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
+    first.total_steps = 2
+    first.run()
+    second = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
+    assert second.resume() and second.step == 2
+    second.run()
+    for (name, a), b in zip(full.model.state_dict().items(), second.model.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, msg=name, atol=0, rtol=0)
+    quiet = dataclasses.replace(p, dynamics=dataclasses.replace(
+        p.dynamics, particle_noise={**p.dynamics.particle_noise, "tiny": 0.0}))  # fmt: skip
+    calm = Trainer(quiet, "FluidCubeShake", [ep], [val], tmp_path / "c.pt")
+    calm.run()
+    assert any(not torch.equal(a, b) for a, b in zip(full.model.parameters(), calm.model.parameters(), strict=True))

@@ -104,6 +104,9 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["base_motion"] = d["base_motion"][scene][p.scale]
     if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
         d.pop("base_motion")
+    noise = d.pop("particle_noise")[p.scale]
+    if d["supervision"] == "particles":  # only there it acts: ours' checkpoints stay valid
+        d["particle_noise"] = noise
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
@@ -193,12 +196,26 @@ def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[
     return {"chamfer": c, "spacing": s, "centroid": m}
 
 
+def noisy_state(s: PointState, std: float, gen: torch.Generator) -> PointState:
+    """``s`` with a random walk of std ``std`` at its last step (GNS's training noise):
+    increments of std ``std / sqrt(H)`` on each of its H past displacements, oldest first,
+    and their sum on its positions, so the history stays the differences of the noisy
+    track, and the loss against the true next positions teaches the model to correct."""
+    n, h, _ = s.history.shape
+    inc = torch.randn(n, h, 3, generator=gen).to(s.pos) * (std / math.sqrt(h))  # [:, 0] is the newest step
+    return PointState(s.pos + inc.sum(1), s.labels, s.history + inc)
+
+
 def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tuple[int, int]],
-                 st: StepSettings, device: str = "cpu") -> dict[str, torch.Tensor]:  # fmt: skip
-    """L_dy summed over the rollout steps, averaged over windows (trajectory index, t)."""
+                 st: StepSettings, device: str = "cpu",
+                 noise: tuple[float, torch.Generator] | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+    """L_dy summed over the rollout steps, averaged over windows (trajectory index, t);
+    with ``noise`` (std, generator) each window starts from ``noisy_state``."""
     eps = [episodes[i] for i, _ in windows]
     times = [t for _, t in windows]
     states = [initial_state(ep, t, st.history, device) for ep, t in zip(eps, times, strict=True)]
+    if noise is not None and noise[0] > 0:
+        states = [noisy_state(s, *noise) for s in states]
     total = {k: torch.zeros((), device=device) for k in ("chamfer", "spacing", "centroid")}
     for k in range(st.rollout_steps):
         states = model_step(model, states, eps, [t + k for t in times], st)
@@ -311,7 +328,10 @@ class Trainer:
             episodes = [rotate_episode(episodes[i], rotation_z(a), self.st.shape_spacing)
                         for (i, _), a in zip(batch, angles, strict=True)]  # fmt: skip
             batch = [(k, t) for k, (_, t) in enumerate(batch)]
-        losses = windows_loss(self.model, episodes, batch, self.st, self.device)
+        noise = None
+        if self.st.supervision == "particles":  # the extracted points have no history to feed back
+            noise = (self.params.dynamics.particle_noise[self.params.scale], self.gen)
+        losses = windows_loss(self.model, episodes, batch, self.st, self.device, noise)
         guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}

@@ -319,4 +319,4 @@ evaluate:
 upper_bound:                        # the correspondence upper bound (DPI-Net's setting: the simulator's particles,
   scenes: []                        #   tracked, MSE loss) trained beside ours for these scenes, each compared with
                                     #   ours in reports/upper_bound/<Scene>.md; [] : none (each costs a dynamics
-                                    #   training: 13-50 min a scene at the default scale, README)
+                                    #   training: 13-27 min a scene at the default scale, more on GranularPush, README)

@@ -646,10 +646,9 @@ def test_tiny_overfit_halves_the_loss(params, tmp_path):
     assert tr.validate() < 0.5 * before
 
 
-def test_resume_equals_uninterrupted(params, tmp_path):
-    ep, val = toy_episode(frames=6), toy_episode(frames=6, seed=1)
-    p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
-                     batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
+def resumed_equals_uninterrupted(p, ep, val, tmp_path) -> Trainer:
+    """Train to the end, and again stopped after 2 steps and resumed: the same weights,
+    bit for bit. Returns the uninterrupted trainer."""
     full = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "a.pt")
     full.run()
     first = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
@@ -660,6 +659,14 @@ def test_resume_equals_uninterrupted(params, tmp_path):
     second.run()
     for (name, a), b in zip(full.model.state_dict().items(), second.model.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=name, atol=0, rtol=0)
+    return full
+
+
+def test_resume_equals_uninterrupted(params, tmp_path):
+    ep, val = toy_episode(frames=6), toy_episode(frames=6, seed=1)
+    p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
+                     batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
+    resumed_equals_uninterrupted(p, ep, val, tmp_path)
 
 
 def test_changed_config_refuses_to_resume(params, tmp_path):
@@ -786,16 +793,7 @@ def test_the_upper_bound_with_training_noise_resumes_to_the_same_weights(params,
                      batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
     p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, supervision="particles"))
     assert p.dynamics.particle_noise["tiny"] > 0
-    full = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "a.pt")
-    full.run()
-    first = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
-    first.total_steps = 2
-    first.run()
-    second = Trainer(p, "FluidCubeShake", [ep], [val], tmp_path / "b.pt")
-    assert second.resume() and second.step == 2
-    second.run()
-    for (name, a), b in zip(full.model.state_dict().items(), second.model.state_dict().values(), strict=True):
-        torch.testing.assert_close(a, b, msg=name, atol=0, rtol=0)
+    full = resumed_equals_uninterrupted(p, ep, val, tmp_path)
     quiet = dataclasses.replace(p, dynamics=dataclasses.replace(
         p.dynamics, particle_noise={**p.dynamics.particle_noise, "tiny": 0.0}))  # fmt: skip
     calm = Trainer(quiet, "FluidCubeShake", [ep], [val], tmp_path / "c.pt")

@@ -45,22 +45,32 @@ def interrupt_on_sigterm() -> None:
     signal.signal(signal.SIGINT, handler)
 
 
-def write_json(path: str | Path, data: Any) -> None:
-    """Write JSON atomically, keys sorted, so reruns give identical bytes."""
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write a text file atomically: a temp sibling, then rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
 
 
-def read_json_or_exit(path: str | Path) -> Any:
-    """An upstream stage's JSON; a missing one is logged and the stage exits 2."""
+def write_json(path: str | Path, data: Any) -> None:
+    """Write JSON atomically, keys sorted, so reruns give identical bytes."""
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def require_file_or_exit(path: str | Path) -> Path:
+    """An upstream stage's file; a missing one is logged and the stage exits 2."""
     path = Path(path)
     if not path.is_file():
         log.error("%s: missing; run the stage that writes it first", path)
         raise SystemExit(2)
-    return json.loads(path.read_text())
+    return path
+
+
+def read_json_or_exit(path: str | Path) -> Any:
+    """An upstream stage's JSON; a missing one is logged and the stage exits 2."""
+    return json.loads(require_file_or_exit(path).read_text())
 
 
 def open_input_or_exit(opener: Callable[..., Any], path: str | Path, scene: str, scale: str, made_by: str) -> Any:

@@ -13,7 +13,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from intphys.cli import load_or_exit, open_input_or_exit, read_json_or_exit, setup_logging, write_json  # noqa: E402
+from intphys.cli import (  # noqa: E402
+    load_or_exit,
+    open_input_or_exit,
+    read_json_or_exit,
+    setup_logging,
+    write_json,
+    write_text_atomic,
+)
 from intphys.config import SCENES  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
 from intphys.points.run import true_labels  # noqa: E402
@@ -122,10 +129,7 @@ def main(argv: list[str] | None = None) -> None:
 
     rel = [os.path.relpath(f, report.parent) for f in figures]
     text = render_report(p, t1, roll, abl, wide, ok, baselines, rel, paired)
-    report.parent.mkdir(parents=True, exist_ok=True)
-    tmp = report.with_name(f".{report.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, report)
+    write_text_atomic(report, text)
     write_json(args.metrics, {"table1": t1, "rollout": roll, "ablation": abl, "wide_pusher": wide, "claims": ok,
                               "paired": paired})  # fmt: skip
     log.info("Table 1 holds in all cells: %s; rollouts beat NeRF-dy in all cells: %s -> %s", ok["table1_all"],

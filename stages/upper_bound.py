@@ -7,13 +7,18 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from intphys.cli import load_or_exit, read_json_or_exit, setup_logging  # noqa: E402
+from intphys.cli import (  # noqa: E402
+    load_or_exit,
+    read_json_or_exit,
+    require_file_or_exit,
+    setup_logging,
+    write_text_atomic,
+)
 from intphys.config import SCENES  # noqa: E402
 from intphys.report import SPLIT_NAMES, SPLITS, plot_curves, read_curves, upper_bound_report, upper_bound_table  # noqa: E402
 
@@ -41,11 +46,7 @@ def main(argv: list[str] | None = None) -> None:
     curves = {}
     for x in SPLITS:
         for name, folder in (("ours", args.ours_curves), ("upper", args.upper_curves)):
-            path = Path(folder) / f"chamfer_{x}.csv"
-            if not path.is_file():
-                log.error("%s: missing; run the stage that writes it first", path)
-                raise SystemExit(2)
-            curves[name, x] = read_curves(path)
+            curves[name, x] = read_curves(require_file_or_exit(Path(folder) / f"chamfer_{x}.csv"))
     report = Path(args.report)
     figure = report.with_suffix(".png")
     plot_curves(figure, f"{args.scene}: Chamfer to the particles", [
@@ -54,9 +55,7 @@ def main(argv: list[str] | None = None) -> None:
                           "static, from the extracted points": curves["ours", x]["static_truth"]})
         for x in SPLITS], "L_c", log=True)  # fmt: skip
     text = upper_bound_report(args.scene, p, upper_bound_table(ours, upper), figure.name)
-    tmp = report.with_name(f".{report.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, report)
+    write_text_atomic(report, text)
     log.info("%s: wrote %s and %s", args.scene, report, figure)
 
 

@@ -273,7 +273,10 @@ dynamics:
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)
     GranularPush: {tiny: none, default: none, paper: none}
-  particle_noise: {tiny: 0.005, default: 0.005, paper: 0.003}  # supervision: particles only: a random walk of
+  particle_history: {tiny: none, default: none, paper: none}  # supervision: particles only: none (zero, as
+                                    #   ours: stable) or tracked (their own past displacements, DPI-Net's:
+                                    #   diverged on FluidPour at 1/12 s a frame; README)
+  particle_noise: {tiny: 0.005, default: 0.005, paper: 0.003}  # particle_history: tracked only: a random walk of
                                     #   this std on each window's first positions and history (GNS's noise)
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement

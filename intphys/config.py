@@ -735,11 +735,17 @@ class DynamicsParams:
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the
     nearest shape point, which the network then corrects (and sees as an input)."""
+    particle_history: dict[ScaleName, Literal["tracked", "none"]]
+    """With ``supervision: particles`` only: the tracked points' displacement history:
+    ``tracked``, their own past displacements (DPI-Net's; an open-loop step feeds its
+    error back through it), or ``none``, zero as the extracted points' (the inputs ours
+    has: the upper bound then differs from ours only in its points and its loss)."""
     particle_noise: dict[ScaleName, float]
-    """With ``supervision: particles`` only: the std (scene units) of the random walk added
-    to each training window's first positions and displacement history (GNS's training
-    noise), so the model learns to correct the errors its own open-loop predictions feed
-    back through the history; 0: none. The extracted points carry no history."""
+    """With ``supervision: particles`` and ``particle_history: tracked`` only: the std
+    (scene units) of the random walk added to each training window's first positions and
+    displacement history (GNS's training noise), so the model learns to correct the
+    errors its own open-loop predictions feed back through the history; 0: none. The
+    extracted points carry no history."""
     lr_factor: float
     lr_patience: int
     sizes: dict[ScaleName, DynamicsSizeParams]
@@ -747,6 +753,7 @@ class DynamicsParams:
 
     def _validate(self, key: str) -> None:
         _require(self.particle_noise, typing.get_args(ScaleName), f"{key}.particle_noise")
+        _require(self.particle_history, typing.get_args(ScaleName), f"{key}.particle_history")
         for scale, v in self.particle_noise.items():
             _non_negative(v, f"{key}.particle_noise.{scale}")
         for name in ("threads", "history", "hidden", "propagation_steps", "rollout_steps", "lr_patience"):

@@ -449,11 +449,17 @@ def upper_bound_table(ours: dict, upper: dict) -> dict:
 def upper_bound_report(scene: str, p: Params, table: dict, figure: str) -> str:
     """reports/upper_bound/<Scene>.md: ours against the correspondence upper bound
     (``upper_bound_table``), the curves' PNG named ``figure``."""
+    d = p.dynamics
+    history = (f"their own past displacements as history (`dynamics.particle_history: tracked`, DPI-Net's), "
+               f"trained with GNS's noise of std {d.particle_noise[p.scale]:g}"
+               if d.particle_history[p.scale] == "tracked" else
+               "no history, as ours (`dynamics.particle_history: none`)")  # fmt: skip
     L = [f"# {scene}: ours against the correspondence upper bound", "",
          f"Written by `upper_bound_report@{scene}` from `metrics/dynamics/{scene}.json` (ours, the paper's setting: "
          f"the extracted points, Chamfer and spacing losses, no correspondence) and `metrics/upper_bound/{scene}.json`"
          f" (DPI-Net's setting: the simulator's particles, subsampled per object by farthest point sampling on the "
-         f"first frame to the mean extracted count and tracked, an MSE loss); scale **{p.scale}**, seed {p.seed}, "
+         f"first frame to the mean extracted count and tracked, {history}, an MSE loss); scale **{p.scale}**, "
+         f"seed {p.seed}, "
          f"params from `{p.source}`, the same dynamics params otherwise. The upper bound starts from the true "
          "particles and so also has a perfect perception. Horizon-mean Chamfer distance L_c to the simulator's "
          "particles (scene units², lower is better) over the same test trajectories.", "",

@@ -767,7 +767,6 @@ def test_training_noise_is_a_random_walk_whose_history_stays_the_tracks_differen
 
 
 def test_the_training_noise_reaches_only_the_particles_training_config():
-    import dataclasses as dc
 
     from intphys.config import load_params
     from intphys.dynamics.train import training_config
@@ -776,22 +775,17 @@ def test_the_training_noise_reaches_only_the_particles_training_config():
 
     p = load_params(REPO / "params.yaml")
     assert "particle_noise" not in training_config(p, "FluidPour")["dynamics"]  # ours' checkpoints stay valid
-    q = dc.replace(p, dynamics=dc.replace(p.dynamics, supervision="particles"))
+    q = particle_params(p, "tracked")
     assert training_config(q, "FluidPour")["dynamics"]["particle_noise"] == p.dynamics.particle_noise[p.scale]
 
 
 def test_the_upper_bound_with_training_noise_resumes_to_the_same_weights(params, tmp_path):
     """The noise is drawn from the trainer's generator, whose state the checkpoint keeps."""
 
-    def tracked(seed: int):
-        ep = toy_episode(frames=6, seed=seed, resample=False)
-        ep.truth, ep.truth_labels = np.stack([f[0] for f in ep.frames]), ep.frames[0][1]
-        return tracked_particles(ep, min_points=4)
-
-    ep, val = tracked(0), tracked(1)
+    ep, val = tracked_toy(0, cube=True), tracked_toy(1, cube=True)
     p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
                      batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
-    p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, supervision="particles"))
+    p = particle_params(p, "tracked")
     assert p.dynamics.particle_noise["tiny"] > 0
     full = resumed_equals_uninterrupted(p, ep, val, tmp_path)
     quiet = dataclasses.replace(p, dynamics=dataclasses.replace(
@@ -799,3 +793,59 @@ def test_the_upper_bound_with_training_noise_resumes_to_the_same_weights(params,
     calm = Trainer(quiet, "FluidCubeShake", [ep], [val], tmp_path / "c.pt")
     calm.run()
     assert any(not torch.equal(a, b) for a, b in zip(full.model.parameters(), calm.model.parameters(), strict=True))
+
+
+def tracked_toy(seed: int = 0, frames: int = 6, cube: bool = False) -> Episode:
+    """``toy_episode``'s fluid block (and cube) riding along with its box, as tracked particles."""
+    ep = toy_episode(frames=frames, seed=seed, cube=cube, resample=False)
+    ep.truth, ep.truth_labels = np.stack([f[0] for f in ep.frames]), ep.frames[0][1]
+    return tracked_particles(ep, min_points=4)
+
+
+def particle_params(p, history: str, noise: float | None = None):
+    d = p.dynamics
+    return dataclasses.replace(p, dynamics=dataclasses.replace(
+        d, supervision="particles", particle_history={**d.particle_history, p.scale: history},
+        particle_noise=d.particle_noise if noise is None else {**d.particle_noise, p.scale: noise}))  # fmt: skip
+
+
+def test_particle_history_decides_what_the_upper_bound_feeds_back_and_reaches_only_its_config():
+    from intphys.config import load_params
+    from intphys.dynamics.train import training_config
+
+    from .conftest import REPO
+
+    p = load_params(REPO / "params.yaml")
+    assert not step_settings(p, "FluidPour").tracked_history  # ours: the extracted points have no history
+    assert not {"particle_history", "particle_noise"} & set(training_config(p, "FluidPour")["dynamics"])
+    tracked, none = particle_params(p, "tracked"), particle_params(p, "none")
+    assert step_settings(tracked, "FluidPour").tracked_history and not step_settings(none, "FluidPour").tracked_history
+    assert training_config(tracked, "FluidPour")["dynamics"]["particle_history"] == "tracked"
+    assert "particle_noise" in training_config(tracked, "FluidPour")["dynamics"]
+    cfg = training_config(none, "FluidPour")["dynamics"]
+    assert cfg["particle_history"] == "none" and "particle_noise" not in cfg  # no history: nothing to perturb
+
+
+def test_an_upper_bound_without_history_steps_its_tracked_points_as_ours_steps_the_same_points():
+    ep = tracked_toy(frames=6)
+    model = net(4)
+    with torch.no_grad():  # a network that moves points, and by their history
+        model.predictor[-1].weight.normal_(0, 0.5)
+    plain = dataclasses.replace(ep, track=None)  # the same points, as extracted ones (no history)
+    none = dataclasses.replace(ST, supervision="particles")
+    tracked = dataclasses.replace(none, tracked_history=True)
+    a, b, c = rollout(model, ep, none, 2), rollout(model, plain, ST, 2), rollout(model, ep, tracked, 2)
+    for (x, _), (y, _) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a[-1][0], c[-1][0], atol=1e-4)  # with its history the same network steps otherwise
+
+
+def test_an_upper_bound_without_history_trains_without_the_noise(params, tmp_path):
+    ep, val = tracked_toy(0), tracked_toy(1)
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")}, batch_size=2)
+    runs = []
+    for name, noise in (("a", 0.0), ("b", 0.01)):
+        t = Trainer(particle_params(p, "none", noise), "FluidCubeShake", [ep], [val], tmp_path / f"{name}.pt")
+        t.run()
+        runs.append(t.model.parameters())
+    assert all(torch.equal(x, y) for x, y in zip(*runs, strict=True))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from intphys.config import SCENES
@@ -247,4 +249,12 @@ def test_the_upper_bound_table_pairs_ours_with_the_upper_bound_by_trajectory():
     assert "| InD | 0.4000 | 0.2000 | 0.9000 | 0.7000 | 2.000 [" in md
     assert "| OoD | 0.3000 | 0.1000 | 0.8000 | 0.6000 | 3.000 [3.000, 3.000], 0/3 |" in md
     assert "![chamfer](FluidPour.png)" in md
+    assert "no history, as ours (`dynamics.particle_history: none`)" in md  # the default
+    p = load_params(REPO / "params.yaml")
+    d = p.dynamics
+    tracked = dataclasses.replace(p, dynamics=dataclasses.replace(
+        d, particle_history={**d.particle_history, p.scale: "tracked"}))  # fmt: skip
+    md = upper_bound_report("FluidPour", tracked, t, "FluidPour.png")
+    assert f"as history (`dynamics.particle_history: tracked`, DPI-Net's), trained with GNS's noise of std " \
+           f"{d.particle_noise[p.scale]:g}" in md  # fmt: skip
 

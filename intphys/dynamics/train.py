@@ -76,6 +76,10 @@ class StepSettings:
     """Precision of the network's products in a step (``DynamicsNet.forward``); training always float32."""
     domain: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """(low, high) corners of the box each predicted point is clamped into; None: no clamp (training)."""
+    tracked_history: bool = False
+    """The points carry their own past displacements as history (the upper bound's tracked
+    particles with ``particle_history: tracked``, DPI-Net's); else zero, as the extracted
+    points' (no correspondence: the paper's)."""
 
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
@@ -88,7 +92,8 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
                         d.supervision, d.shape_spacing[p.scale], d.centroid_weight[scene][p.scale],
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
                         d.rollout_dtype[scene][p.scale],
-                        (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None)  # fmt: skip
+                        (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None,
+                        d.supervision == "particles" and d.particle_history[p.scale] == "tracked")  # fmt: skip
 
 
 def training_config(p: Params, scene: str, spacing_weight: float | None = None) -> dict[str, Any]:
@@ -104,9 +109,11 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["base_motion"] = d["base_motion"][scene][p.scale]
     if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
         d.pop("base_motion")
-    noise = d.pop("particle_noise")[p.scale]
-    if d["supervision"] == "particles":  # only there it acts: ours' checkpoints stay valid
-        d["particle_noise"] = noise
+    noise, history = d.pop("particle_noise")[p.scale], d.pop("particle_history")[p.scale]
+    if d["supervision"] == "particles":  # only there they act: ours' checkpoints stay valid
+        d["particle_history"] = history
+        if history == "tracked":  # the noise acts on the history it feeds back
+            d["particle_noise"] = noise
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
@@ -142,10 +149,13 @@ class PointState:
     history: torch.Tensor  # (P, H, 3)
 
 
-def initial_state(ep: Episode, t: int, history: int, device: str = "cpu") -> PointState:
+def initial_state(ep: Episode, t: int, history: int, device: str = "cpu", tracked: bool = True) -> PointState:
+    """Frame t's points, with their tracked history where the episode has one and
+    ``tracked``, else zero."""
     pts, labels = ep.frames[t]
+    hist = ep.point_history(t, history) if tracked else np.zeros((len(pts), history, 3), np.float32)
     return PointState(torch.as_tensor(pts, dtype=torch.float32, device=device), labels,
-                      torch.as_tensor(ep.point_history(t, history), device=device))  # fmt: skip
+                      torch.as_tensor(hist, device=device))  # fmt: skip
 
 
 def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Episode], times: list[int],
@@ -166,7 +176,7 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
         if box is not None:  # stopped at the wall; a tracked history sees the step that was taken
             pos = torch.minimum(torch.maximum(pos, box[0]), box[1])
             d = pos - s.pos
-        if st.supervision == "particles":  # tracked: the new displacement enters the history
+        if st.tracked_history:  # the new displacement enters the history
             hist = torch.cat([d[:, None], s.history[:, :-1]], 1)
         else:
             hist = s.history
@@ -213,7 +223,7 @@ def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tupl
     with ``noise`` (std, generator) each window starts from ``noisy_state``."""
     eps = [episodes[i] for i, _ in windows]
     times = [t for _, t in windows]
-    states = [initial_state(ep, t, st.history, device) for ep, t in zip(eps, times, strict=True)]
+    states = [initial_state(ep, t, st.history, device, st.tracked_history) for ep, t in zip(eps, times, strict=True)]
     if noise is not None and noise[0] > 0:
         states = [noisy_state(s, *noise) for s in states]
     total = {k: torch.zeros((), device=device) for k in ("chamfer", "spacing", "centroid")}
@@ -329,7 +339,7 @@ class Trainer:
                         for (i, _), a in zip(batch, angles, strict=True)]  # fmt: skip
             batch = [(k, t) for k, (_, t) in enumerate(batch)]
         noise = None
-        if self.st.supervision == "particles":  # the extracted points have no history to feed back
+        if self.st.tracked_history:  # the noise is for the history an open-loop step feeds back
             noise = (self.params.dynamics.particle_noise[self.params.scale], self.gen)
         losses = windows_loss(self.model, episodes, batch, self.st, self.device, noise)
         guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)

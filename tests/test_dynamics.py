@@ -767,7 +767,6 @@ def test_training_noise_is_a_random_walk_whose_history_stays_the_tracks_differen
 
 
 def test_the_training_noise_reaches_only_the_particles_training_config():
-
     from intphys.config import load_params
     from intphys.dynamics.train import training_config
 

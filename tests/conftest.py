@@ -17,15 +17,6 @@ from intphys.config import Params, load_params
 REPO = Path(__file__).resolve().parents[1]
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Every test that reads the tiny pipeline's outputs runs on one pytest-xdist worker
-    (``--dist loadgroup``): a session fixture is built once per worker, and a second
-    worker building ``tiny_repo`` would run the whole pipeline again."""
-    for item in items:
-        if "tiny_repo" in getattr(item, "fixturenames", ()):
-            item.add_marker(pytest.mark.xdist_group("tiny_repo"))
-
-
 @pytest.fixture(scope="session")
 def taichi_cpu():
     from intphys.sim.run import init_taichi

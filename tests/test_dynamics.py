@@ -846,5 +846,5 @@ def test_an_upper_bound_without_history_trains_without_the_noise(params, tmp_pat
     for name, noise in (("a", 0.0), ("b", 0.01)):
         t = Trainer(particle_params(p, "none", noise), "FluidCubeShake", [ep], [val], tmp_path / f"{name}.pt")
         t.run()
-        runs.append(t.model.parameters())
+        runs.append(list(t.model.parameters()))
     assert all(torch.equal(x, y) for x, y in zip(*runs, strict=True))

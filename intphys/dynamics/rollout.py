@@ -23,7 +23,8 @@ PREDICTORS = ("model", "static", "follow_shape")
 def rollout(model: DynamicsNet, ep: Episode, st: StepSettings, start: int = 0) -> Frames:
     """(points, labels) of frames start..F-1: the points of frame ``start`` stepped by the
     model, each prediction fed back in, the shapes at their known states."""
-    state = initial_state(ep, start, st.history, str(next(model.parameters()).device), st.tracked_history)
+    state = initial_state(ep, start, st.history, str(next(model.parameters()).device),
+                          tracked=st.tracked_history)
     out = [(state.pos.cpu().numpy().copy(), state.labels)]
     for t in range(start, ep.length - 1):
         if len(state.pos):

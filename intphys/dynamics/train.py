@@ -149,9 +149,9 @@ class PointState:
     history: torch.Tensor  # (P, H, 3)
 
 
-def initial_state(ep: Episode, t: int, history: int, device: str = "cpu", tracked: bool = True) -> PointState:
+def initial_state(ep: Episode, t: int, history: int, device: str = "cpu", *, tracked: bool) -> PointState:
     """Frame t's points, with their tracked history where the episode has one and
-    ``tracked``, else zero."""
+    ``tracked`` (``StepSettings.tracked_history``), else zero."""
     pts, labels = ep.frames[t]
     hist = ep.point_history(t, history) if tracked else np.zeros((len(pts), history, 3), np.float32)
     return PointState(torch.as_tensor(pts, dtype=torch.float32, device=device), labels,
@@ -223,7 +223,8 @@ def windows_loss(model: DynamicsNet, episodes: list[Episode], windows: list[tupl
     with ``noise`` (std, generator) each window starts from ``noisy_state``."""
     eps = [episodes[i] for i, _ in windows]
     times = [t for _, t in windows]
-    states = [initial_state(ep, t, st.history, device, st.tracked_history) for ep, t in zip(eps, times, strict=True)]
+    states = [initial_state(ep, t, st.history, device, tracked=st.tracked_history)
+              for ep, t in zip(eps, times, strict=True)]
     if noise is not None and noise[0] > 0:
         states = [noisy_state(s, *noise) for s in states]
     total = {k: torch.zeros((), device=device) for k in ("chamfer", "spacing", "centroid")}

@@ -192,8 +192,8 @@ perception:
   sizes:                            # Adam as the paper (1e-4 at paper scale); x0.2 after 3 stalled checks;
                                     # compute_dtype auto: bfloat16 where the device multiplies it in hardware
                                     # (AMX, AVX-512 BF16, a GPU), float32 elsewhere (emulated bfloat16: 12x slower)
-    tiny: {width: 32, blocks: 2, combine_block: 1, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 5.0e-4,
-           val_every: 25, checkpoint_every: 50, eval_frames_per_trajectory: 1, compute_dtype: float32}
+    tiny: {width: 32, blocks: 2, combine_block: 1, steps: 75, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 1.0e-3,
+           val_every: 25, checkpoint_every: 25, eval_frames_per_trajectory: 1, compute_dtype: float32}
     default: {width: 96, blocks: 4, combine_block: 2, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, fine_samples_per_ray: 0, learning_rate: 5.0e-4,
               val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: auto}
     paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, fine_samples_per_ray: 64, learning_rate: 1.0e-4,
@@ -302,9 +302,9 @@ baselines:                          # NeRF-dy and the GQN-like autoencoder (READ
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:                            # representation: same frames x rays x samples per step as perception
-    tiny: {latent: 32, nerf_width: 32, nerf_blocks: 2, steps: 150, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16,
-           learning_rate: 5.0e-4, dynamics_steps: 200, dynamics_batch: 8, dynamics_rollout_steps: 2,
-           dynamics_learning_rate: 1.0e-3, val_every: 25, checkpoint_every: 50}
+    tiny: {latent: 32, nerf_width: 32, nerf_blocks: 2, steps: 75, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16,
+           learning_rate: 5.0e-4, dynamics_steps: 100, dynamics_batch: 8, dynamics_rollout_steps: 2,
+           dynamics_learning_rate: 1.0e-3, val_every: 25, checkpoint_every: 25}
     default: {latent: 128, nerf_width: 96, nerf_blocks: 4, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32,
               learning_rate: 5.0e-4, dynamics_steps: 3000, dynamics_batch: 32, dynamics_rollout_steps: 5,
               dynamics_learning_rate: 1.0e-3, val_every: 50, checkpoint_every: 100}

@@ -22,10 +22,11 @@ def setup_logging() -> None:
     logging.basicConfig(level=os.environ.get("INTPHYS_LOG", "INFO"), format="%(levelname)s %(name)s: %(message)s")
 
 
-def load_or_exit(path: str | Path) -> Params:
-    """Load params; on a bad file log the error and exit 2 before any work."""
+def load_or_exit(path: str | Path, *, precisions: bool = True) -> Params:
+    """Load params; on a bad file log the error and exit 2 before any work.
+    ``precisions``: as ``load_params``."""
     try:
-        p = load_params(path)
+        p = load_params(path, precisions=precisions)
     except ConfigError as e:
         log.error("%s", e)
         raise SystemExit(2) from None

@@ -1181,14 +1181,17 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
 
 
-def load_params(path: str | Path = "params.yaml") -> Params:
-    """Load and check the whole params file; raises ConfigError naming file and key."""
+def load_params(path: str | Path = "params.yaml", *, precisions: bool = True) -> Params:
+    """Load and check the whole params file; raises ConfigError naming file and key.
+    ``precisions=False`` leaves every ``auto`` precision as it is, for the stages that run
+    no torch (simulate, render): resolving them imports torch, about 3 s a process."""
     data = read_yaml(path)
     try:
         params = _build(Params, data, "")
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None
-    return resolve_auto_dtypes(dataclasses.replace(params, source=str(path)))
+    params = dataclasses.replace(params, source=str(path))
+    return resolve_auto_dtypes(params) if precisions else params
 
 
 def resolve_auto_dtypes(p: Params, native: Callable[[str], bool] | None = None) -> Params:

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--plots", required=True, help="folder for the preview GIF and PNG")
     args = ap.parse_args(argv)
     setup_logging()
-    p = load_or_exit(args.params)
+    p = load_or_exit(args.params, precisions=False)  # no torch here: its import would cost 3 s
     sim = open_input_or_exit(open_sim, args.sim, args.scene, p.scale, "simulate")
     ids = trajectory_ids(sim)
     if p.render.preview.trajectory >= len(ids):

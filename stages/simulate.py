@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--metrics", required=True, help="metrics JSON")
     args = ap.parse_args(argv)
     setup_logging()
-    p = load_or_exit(args.params)
+    p = load_or_exit(args.params, precisions=False)  # no torch here: its import would cost 3 s
     interrupt_on_sigterm()
     jobs = plan_trajectories(p, args.scene)
     sp = p.scale_params

@@ -16,6 +16,14 @@ from intphys.config import Params, load_params
 
 REPO = Path(__file__).resolve().parents[1]
 
+NO_TORCH = [
+    sys.executable, "-c",
+    "import runpy, sys; sys.modules['torch'] = None; sys.argv = sys.argv[1:];"
+    " runpy.run_path(sys.argv[0], run_name='__main__')",
+]  # fmt: skip
+"""Runs the script that follows as ``python`` would, with torch unimportable: simulate and
+render need none, and importing it costs each of their processes about 3 s."""
+
 
 @pytest.fixture(scope="session")
 def taichi_cpu():

@@ -26,12 +26,12 @@ from intphys.render.colour_prior import colour_mask, colour_mask_naive, prior_ra
 from intphys.render.geometry import cube_template, fluid_surface, rigid_fit
 from intphys.render.store import IMAGE_KEYS, open_render, read_cameras
 
-from .conftest import REPO
+from .conftest import NO_TORCH, REPO
 
 
 def run_stage(repo: Path, scene: str, out: Path, params: Path | None = None, **kw) -> subprocess.CompletedProcess:
     cmd = [
-        sys.executable, str(repo / "stages" / "render.py"), "--scene", scene,
+        *NO_TORCH, str(repo / "stages" / "render.py"), "--scene", scene,
         "--params", str(params or repo / "params.yaml"), "--sim", str(repo / "data" / "sim" / f"{scene}.zarr"),
         "--out", str(out), "--metrics", str(out.with_suffix(".json")), "--plots", str(out.with_suffix(".plots")),
     ]  # fmt: skip

@@ -18,7 +18,7 @@ from ruamel.yaml import YAML
 from intphys.io.stores import StoreError, atomic_store, open_store, store_digest, write_array
 from intphys.sim.store import open_sim, read_trajectory
 
-from .conftest import REPO
+from .conftest import NO_TORCH, REPO
 
 SCENE = "FluidCubeShake"
 
@@ -38,7 +38,7 @@ def write_params(path: Path, frames: int | None = None, **simulate) -> Path:
 
 def run_stage(workdir: Path, params: Path, scene: str = SCENE, **kw) -> subprocess.CompletedProcess:
     cmd = [
-        sys.executable,
+        *NO_TORCH,
         str(REPO / "stages" / "simulate.py"),
         "--scene",
         scene,

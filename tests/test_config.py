@@ -855,3 +855,13 @@ def test_load_params_resolves_auto_with_this_machines_probe(monkeypatch):
     p = load_params(REPO_PARAMS)
     assert p.perception.sizes["default"].compute_dtype == "float32"
     assert p.dynamics.rollout_dtype["GranularPush"]["default"] == "float32"
+
+
+def test_load_params_without_precisions_leaves_auto_and_asks_nothing(monkeypatch):
+    import intphys.runtime as runtime
+
+    monkeypatch.setattr(runtime, "native_bfloat16", lambda device="cpu": pytest.fail("asked"))
+    p = load_params(REPO_PARAMS, precisions=False)
+    assert p.perception.sizes["default"].compute_dtype == "auto" and p.resolved == ()
+    assert p.dynamics.rollout_dtype["GranularPush"]["default"] == "auto"
+    assert p == _raw_params()  # nothing else differs from the file

@@ -7,7 +7,9 @@ checks the loaded values or the exact ``ConfigError`` message. Nothing here simu
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import re
 from collections.abc import Callable
 from io import StringIO
@@ -30,9 +32,16 @@ def _yaml() -> YAML:
     return yaml
 
 
+@functools.cache
+def _shipped_round_trip() -> Any:
+    """params.yaml through the round-trip loader, parsed once: each test mutates a deep copy
+    (the parse is 0.19 s, a third of a test here)."""
+    return _yaml().load(REPO_PARAMS.read_text())
+
+
 def write_params(tmp_path: Path, mutate: Callable[[Any], None] | None = None) -> Path:
     """Copy params.yaml into tmp_path, applying ``mutate`` to its round-trip data first."""
-    data = _yaml().load(REPO_PARAMS.read_text())
+    data = copy.deepcopy(_shipped_round_trip())
     if mutate is not None:
         mutate(data)
     buf = StringIO()

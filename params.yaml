@@ -11,7 +11,7 @@ scales:
   tiny:
     settings: [Env1, Extrapolate]   # which settings of the scene table are simulated
     trajectories_per_setting: 2
-    frames_per_trajectory: 20
+    frames_per_trajectory: 12
     frame_dt_s: 0.1
     particle_count_scale: 0.08      # x the table's particle counts (spacing grows to fill the same volume)
   default:

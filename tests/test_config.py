@@ -168,7 +168,7 @@ def test_tiny_scale_values(tmp_path):
     sp = load_params(write_params(tmp_path, set_key("scale", "tiny"))).scale_params
     assert sp.settings == ("Env1", "Extrapolate")
     assert sp.trajectories_per_setting == 2
-    assert sp.frames_per_trajectory == 20
+    assert sp.frames_per_trajectory == 12
     assert sp.particle_count_scale == 0.08
 
 

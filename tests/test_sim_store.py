@@ -126,7 +126,7 @@ def test_reader_refuses_incomplete_store(stores, tmp_path):
 def test_read_trajectory_round_trip(stores):
     root = open_sim(stores["serial"])
     t = read_trajectory(root, 0)
-    assert t["particles/position"].shape[0] == 20 and t["attrs"]["setting"] == "Env1"
+    assert t["particles/position"].shape[0] == 12 and t["attrs"]["setting"] == "Env1"
 
 
 def test_bad_params_write_nothing(tmp_path):

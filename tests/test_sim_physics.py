@@ -136,7 +136,10 @@ def test_cubes_float_and_stay_rigid(taichi_cpu, params):
 
 @pytest.fixture(scope="module")
 def scene_runs(taichi_cpu, params):
-    """One tiny trajectory of every scene (two for FluidCubeShake: Env1 and Extrapolate)."""
+    """One tiny trajectory of every scene (two for FluidCubeShake: Env1 and Extrapolate),
+    2 s long whatever the tiny scale's frame count: the push needs that long to move grains."""
+    params = dataclasses.replace(params, scales={**params.scales, "tiny": dataclasses.replace(
+        params.scales["tiny"], frames_per_trajectory=20)})  # fmt: skip
     runs = {}
     for scene, setting in [("FluidPour", "Env1"), ("FluidCubeShake", "Extrapolate"), ("GranularPush", "Env1")]:
         solver = make_solver(params, scene)

@@ -15,12 +15,14 @@ import pytest
 import zarr
 from ruamel.yaml import YAML
 
+from intphys.config import load_params
 from intphys.io.stores import StoreError, atomic_store, open_store, store_digest, write_array
 from intphys.sim.store import open_sim, read_trajectory
 
 from .conftest import NO_TORCH, REPO
 
 SCENE = "FluidCubeShake"
+TINY_FRAMES = load_params(REPO / "params.yaml", precisions=False).scales["tiny"].frames_per_trajectory
 
 
 def write_params(path: Path, frames: int | None = None, **simulate) -> Path:
@@ -90,7 +92,7 @@ def test_contract(stores):
         splits[tid] = (g.attrs["setting"], g.attrs["split"])
         pos, mat, inst = g["particles/position"], g["particles/material"], g["particles/instance"]
         f, n, three = pos.shape
-        assert (f, three) == (20, 3) and pos.dtype == np.float32
+        assert (f, three) == (TINY_FRAMES, 3) and pos.dtype == np.float32
         assert mat.shape == (n,) and mat.dtype == np.int8 and inst.shape == (n,) and inst.dtype == np.int16
         m = mat[...]
         i = inst[...]
@@ -126,7 +128,7 @@ def test_reader_refuses_incomplete_store(stores, tmp_path):
 def test_read_trajectory_round_trip(stores):
     root = open_sim(stores["serial"])
     t = read_trajectory(root, 0)
-    assert t["particles/position"].shape[0] == 12 and t["attrs"]["setting"] == "Env1"
+    assert t["particles/position"].shape[0] == TINY_FRAMES and t["attrs"]["setting"] == "Env1"
 
 
 def test_bad_params_write_nothing(tmp_path):

@@ -15,14 +15,12 @@ import pytest
 import zarr
 from ruamel.yaml import YAML
 
-from intphys.config import load_params
 from intphys.io.stores import StoreError, atomic_store, open_store, store_digest, write_array
 from intphys.sim.store import open_sim, read_trajectory
 
 from .conftest import NO_TORCH, REPO
 
 SCENE = "FluidCubeShake"
-TINY_FRAMES = load_params(REPO / "params.yaml", precisions=False).scales["tiny"].frames_per_trajectory
 
 
 def write_params(path: Path, frames: int | None = None, **simulate) -> Path:
@@ -79,7 +77,7 @@ def test_same_seed_same_bytes_for_any_worker_and_thread_count(stores):
     assert all(a[k] == b[k] for k in a)
 
 
-def test_contract(stores):
+def test_contract(stores, params):
     root = open_sim(stores["serial"], SCENE)
     attrs = root.attrs.asdict()
     assert attrs["format_version"] == 1 and attrs["scene"] == SCENE and attrs["complete"] is True
@@ -92,7 +90,7 @@ def test_contract(stores):
         splits[tid] = (g.attrs["setting"], g.attrs["split"])
         pos, mat, inst = g["particles/position"], g["particles/material"], g["particles/instance"]
         f, n, three = pos.shape
-        assert (f, three) == (TINY_FRAMES, 3) and pos.dtype == np.float32
+        assert (f, three) == (params.scale_params.frames_per_trajectory, 3) and pos.dtype == np.float32
         assert mat.shape == (n,) and mat.dtype == np.int8 and inst.shape == (n,) and inst.dtype == np.int16
         m = mat[...]
         i = inst[...]
@@ -125,10 +123,11 @@ def test_reader_refuses_incomplete_store(stores, tmp_path):
         open_store(stores["serial"], "GranularPush")
 
 
-def test_read_trajectory_round_trip(stores):
+def test_read_trajectory_round_trip(stores, params):
     root = open_sim(stores["serial"])
     t = read_trajectory(root, 0)
-    assert t["particles/position"].shape[0] == TINY_FRAMES and t["attrs"]["setting"] == "Env1"
+    frames = params.scale_params.frames_per_trajectory
+    assert t["particles/position"].shape[0] == frames and t["attrs"]["setting"] == "Env1"
 
 
 def test_bad_params_write_nothing(tmp_path):

@@ -184,6 +184,8 @@ perception:
     GranularPush: false
   pe_frequencies: 6                 # pixelNeRF's positional encoding
   pe_scale: 1.0
+  view_frame: false                 # also encode each point in every input view's camera frame (pixelNeRF), README
+  ssim_patch: 12                    # pixels a side of the patch SSIM loss's patches (sizes.<scale>.ssim_weight)
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement (36 tried: README)
   label_loss_weight: 0.05
@@ -193,11 +195,14 @@ perception:
                                     # compute_dtype auto: bfloat16 where the device multiplies it in hardware
                                     # (AMX, AVX-512 BF16, a GPU), float32 elsewhere (emulated bfloat16: 12x slower)
     tiny: {width: 32, blocks: 2, combine_block: 1, steps: 75, batch_frames: 1, rays_per_frame: 128, samples_per_ray: 16, fine_samples_per_ray: 8, learning_rate: 1.0e-3,
-           val_every: 25, checkpoint_every: 25, eval_frames_per_trajectory: 1, compute_dtype: float32}
+           val_every: 25, checkpoint_every: 25, eval_frames_per_trajectory: 1, compute_dtype: float32,
+           ssim_weight: 0.0, ssim_patches: 0}
     default: {width: 96, blocks: 4, combine_block: 2, steps: 1800, batch_frames: 2, rays_per_frame: 256, samples_per_ray: 32, fine_samples_per_ray: 0, learning_rate: 5.0e-4,
-              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: auto}
+              val_every: 50, checkpoint_every: 50, eval_frames_per_trajectory: 2, compute_dtype: auto,
+              ssim_weight: 0.0, ssim_patches: 0}
     paper: {width: 512, blocks: 5, combine_block: 3, steps: 200000, batch_frames: 4, rays_per_frame: 256, samples_per_ray: 64, fine_samples_per_ray: 64, learning_rate: 1.0e-4,
-            val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10, compute_dtype: float32}
+            val_every: 1000, checkpoint_every: 1000, eval_frames_per_trajectory: 10, compute_dtype: float32,
+            ssim_weight: 0.0, ssim_patches: 0}
 
 points:
   workers: 2

@@ -456,6 +456,11 @@ class RenderParams:
             raise ConfigError(f"{key}.preview.trajectory: expected an integer >= 0, got {self.preview.trajectory}")
 
 
+SSIM_WINDOW = 7
+"""Side of the patch SSIM loss's Gaussian window (sigma 1.5; the metric's is 11, which
+would leave a 12-pixel patch two values a side)."""
+
+
 @dataclass(frozen=True)
 class PerceptionSizeParams:
     """Model size and training budget of the perception module at one scale."""
@@ -488,11 +493,21 @@ class PerceptionSizeParams:
     """Precision of the encoder's convolutions and the MLP's products and activations, in
     training and everywhere the model runs after (weights, compositing and losses stay
     float32); ``auto`` as ``ComputeDType`` says, for ``perception.device``."""
+    ssim_weight: float
+    """Weight of the patch SSIM loss, 1 - SSIM of rendered ``perception.ssim_patch``-pixel
+    patches of the target views (as 3D Gaussian splatting's D-SSIM term); 0: L2 alone."""
+    ssim_patches: int
+    """Patches per frame for that loss, drawn out of ``rays_per_frame`` (the step's cost
+    stays); every ray, patch or not, enters the L2 loss."""
 
     def _validate(self, key: str) -> None:
         for name in ("width", "blocks", "steps", "batch_frames", "rays_per_frame", "samples_per_ray",
                      "learning_rate", "val_every", "checkpoint_every", "eval_frames_per_trajectory"):  # fmt: skip
             _positive(getattr(self, name), f"{key}.{name}")
+        _non_negative(self.ssim_weight, f"{key}.ssim_weight")
+        _non_negative(self.ssim_patches, f"{key}.ssim_patches")
+        if self.ssim_weight > 0 and self.ssim_patches == 0:
+            raise ConfigError(f"{key}.ssim_patches: expected an integer > 0 with ssim_weight {self.ssim_weight}, got 0")
         if not 1 <= self.combine_block <= self.blocks:
             got = self.combine_block
             raise ConfigError(f"{key}.combine_block: expected an integer in [1, blocks={self.blocks}], got {got}")
@@ -523,6 +538,12 @@ class PerceptionParams:
     """Positional-encoding octaves (pixelNeRF: 6)."""
     pe_scale: float
     """Scene units to the encoding's unit (pixelNeRF's freq_factor)."""
+    view_frame: bool
+    """Also encode each point in every input view's camera frame, before the views are
+    pooled (pixelNeRF's per-view code); false: the world-frame code alone."""
+    ssim_patch: int
+    """Side in pixels of the patch SSIM loss's patches (``sizes.<scale>.ssim_weight``),
+    at least its 7 x 7 Gaussian window (sigma 1.5, as the metric's)."""
     lr_factor: float
     """Learning rate times this when validation stalls (paper: reduce by 80%)."""
     lr_patience: int
@@ -552,6 +573,15 @@ class PerceptionParams:
         _require(self.bounds, SCENES, f"{key}.bounds")
         _require(self.mask_carving, SCENES, f"{key}.mask_carving")
         _require(self.sizes, typing.get_args(ScaleName), f"{key}.sizes")
+        if self.ssim_patch < SSIM_WINDOW:
+            got = self.ssim_patch
+            raise ConfigError(f"{key}.ssim_patch: expected an integer >= {SSIM_WINDOW} (the window), got {got}")
+        for scale, size in self.sizes.items():
+            if size.ssim_patches * self.ssim_patch**2 > size.rays_per_frame:
+                raise ConfigError(
+                    f"{key}.sizes.{scale}.ssim_patches: {size.ssim_patches} patches of {self.ssim_patch}^2 pixels "
+                    f"exceed rays_per_frame {size.rays_per_frame}"
+                )
         for scene in SCENES:
             b = self.bounds[scene]
             if not (b[0] < b[1] and b[2] < b[3] and b[4] < b[5]):

@@ -505,6 +505,17 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "scenes.FluidPour.actions.tilt_deg: expected a range within [0, 180], got [0.0, 200.0]",
         ),
         ("dynamics.shape_spacing.default", -0.1, "dynamics.shape_spacing.default: expected a number >= 0, got -0.1"),
+        ("perception.ssim_patch", 5, "perception.ssim_patch: expected an integer >= 7 (the window), got 5"),
+        (
+            "perception.sizes.default.ssim_weight",
+            -0.1,
+            "perception.sizes.default.ssim_weight: expected a number >= 0, got -0.1",
+        ),
+        (
+            "perception.sizes.default.ssim_patches",
+            3,
+            "perception.sizes.default.ssim_patches: 3 patches of 12^2 pixels exceed rays_per_frame 256",
+        ),
         (
             "dynamics.centroid_weight.FluidCubeShake.default",
             -1.0,

@@ -19,6 +19,7 @@ from intphys.perception.model import (
     N_LABELS,
     PixelNeRF,
     build_model,
+    camera_frame,
     class_to_label,
     label_to_class,
     positional_encoding,
@@ -58,6 +59,12 @@ def test_projection_matches_the_contract_and_rays_invert_it():
         back, _ = project((o + t * d).numpy().astype(np.float64), w2c[2].astype(np.float64), K[2].astype(np.float64))
         np.testing.assert_allclose(back, px.numpy() + 0.5, atol=1e-3)
     np.testing.assert_allclose(d.norm(dim=-1).numpy(), 1.0, atol=1e-6)
+    # the camera frame (view_frame's code): the depth is along -z, and the frame is a rigid map of the world
+    x = torch.tensor(pts, dtype=torch.float32)
+    q = camera_frame(x[None], torch.from_numpy(w2c))
+    torch.testing.assert_close(-q[..., 2], z, atol=1e-5, rtol=0)
+    eye = torch.from_numpy(np.linalg.inv(w2c)[:, :3, 3].astype(np.float32))  # each camera's centre
+    torch.testing.assert_close(q[0].norm(dim=-1), (x[None] - eye[:, None]).norm(dim=-1), atol=1e-4, rtol=0)
 
 
 def test_bilinear_feature_sampling_on_a_hand_made_map():
@@ -223,6 +230,73 @@ def test_batches_draw_foreground_rays_from_target_views(synthetic):
         np.testing.assert_allclose(b.rgb[0, k].numpy(), rgb[v, r, c] / 255.0, atol=1e-6)
 
 
+def test_patch_rays_are_whole_patches_inside_one_target_view(synthetic):
+    path, p = synthetic
+    root = zarr.open_group(str(path), mode="r")
+    src = FrameSource(root, ["000000"])
+    from intphys.perception.data import FrameRef
+
+    refs = [FrameRef("000000", 2), FrameRef("000000", 4)]
+    b = make_batch(src, refs, (0, 1), 100, 0.5, np.random.default_rng(0), patches=2, patch=5)
+    assert b.pixels.shape == (2, 100, 2)  # 50 random rays, then the two patches' 50
+    for i, ref in enumerate(refs):
+        rgb = root["trajectories/000000/rgb"][ref.frame]
+        for k in range(2):
+            s = slice(50 + 25 * k, 75 + 25 * k)
+            pix, views = b.pixels[i, s].reshape(5, 5, 2), b.views[i, s]
+            assert len(views.unique()) == 1 and int(views[0]) in {2, 3, 4, 5}
+            c0, r0 = pix[0, 0].tolist()
+            assert 0 <= c0 <= SIZE - 5 and 0 <= r0 <= SIZE - 5
+            np.testing.assert_array_equal(pix[..., 0].numpy(), c0 + np.arange(5)[None, :].repeat(5, 0))  # row by row
+            np.testing.assert_array_equal(pix[..., 1].numpy(), r0 + np.arange(5)[:, None].repeat(5, 1))
+            want = rgb[int(views[0]), r0 : r0 + 5, c0 : c0 + 5].reshape(25, 3) / 255.0
+            np.testing.assert_allclose(b.rgb[i, s].numpy(), want, atol=1e-6)
+    with pytest.raises(ValueError, match="patches of 20 pixels"):
+        make_batch(src, refs, (0, 1), 400, 0.5, np.random.default_rng(0), patches=1, patch=20)
+
+
+def test_patch_ssim_matches_its_naive_reference_and_scikit_image():
+    from skimage.metrics import structural_similarity
+
+    from intphys.perception.train import patch_ssim, patch_ssim_naive
+
+    torch.manual_seed(0)
+    a = torch.rand(3, 12, 12, 3)
+    b = (a + 0.1 * torch.randn_like(a)).clamp(0, 1)
+    torch.testing.assert_close(patch_ssim(a, b), patch_ssim_naive(a, b), atol=1e-6, rtol=0)
+    assert float(patch_ssim(a, a)) == pytest.approx(1.0, abs=1e-6)
+    # with the metric's 11-tap window on a whole image: scikit-image's mean SSIM (its
+    # border, cropped, is where the window does not fit)
+    x = torch.rand(1, 30, 30, 3)
+    y = (x + 0.2 * torch.randn_like(x)).clamp(0, 1)
+    ref = structural_similarity(x[0].double().numpy(), y[0].double().numpy(), channel_axis=-1, data_range=1.0,
+                                gaussian_weights=True, sigma=1.5, use_sample_covariance=False)  # fmt: skip
+    assert float(patch_ssim(x, y, window=11)) == pytest.approx(ref, abs=1e-5)
+    # differentiable: a blurred patch is pulled towards the truth's contrast
+    blur = a.mean((1, 2), keepdim=True).expand_as(a).clone().requires_grad_(True)
+    (1 - patch_ssim(blur, a)).backward()
+    assert torch.isfinite(blur.grad).all() and blur.grad.abs().sum() > 0
+
+
+def test_the_patch_ssim_loss_trains_and_enters_the_config_only_when_on(synthetic, tmp_path):
+    path, p = synthetic
+    per = dataclasses.replace(p.perception, ssim_patch=7)
+    q = dataclasses.replace(p, perception=per)
+    tr = make_trainer(path, q, tmp_path / "s.pt", ssim_weight=0.2, ssim_patches=1)
+    losses = tr.train_step()
+    assert 0 < losses["ssim"] < 2 and np.isfinite(losses["total"])  # SSIM is in [-1, 1]
+    assert losses["total"] == pytest.approx(losses["rgb"] + per.label_loss_weight * losses["label"]
+                                            + 0.2 * losses["ssim"], rel=1e-5)  # fmt: skip
+    tr.run()
+    config = torch.load(tmp_path / "s.pt", weights_only=False)["config"]
+    assert config["size"]["ssim_weight"] == 0.2 and config["perception"]["ssim_patch"] == 7
+    with pytest.raises(TrainingError, match=r"size.ssim_weight"):
+        make_trainer(path, q, tmp_path / "s.pt", ssim_weight=0.5, ssim_patches=1).resume()
+    make_trainer(path, p, tmp_path / "plain.pt", steps=2).run()
+    plain = torch.load(tmp_path / "plain.pt", weights_only=False)["config"]
+    assert "ssim_weight" not in plain["size"] and "ssim_patch" not in plain["perception"]
+
+
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path, compute_dtype):
     path, p = synthetic
@@ -353,9 +427,11 @@ def test_bfloat16_compute_follows_the_float32_model_and_returns_float32():
     assert build_model(fp32, p.perception, "FluidCubeShake").compute_dtype == torch.float32
 
 
-@pytest.mark.parametrize("compute_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize(("compute_dtype", "view_frame"),
+                         [(torch.float32, False), (torch.bfloat16, False), (torch.float32, True)])  # fmt: skip
 @pytest.mark.parametrize("combine_block", [1, 3])
-def test_a_query_without_autograd_equals_the_autograd_one_bit_for_bit(monkeypatch, compute_dtype, combine_block):
+def test_a_query_without_autograd_equals_the_autograd_one_bit_for_bit(monkeypatch, compute_dtype, view_frame,
+                                                                      combine_block):  # fmt: skip
     """Without autograd the encoder's sum and the blocks work in place and the points go
     through the MLP in cache-sized slices: the same values, which extraction's results
     (and the committed points) rely on."""
@@ -363,7 +439,8 @@ def test_a_query_without_autograd_equals_the_autograd_one_bit_for_bit(monkeypatc
     w2c, K = (torch.from_numpy(a) for a in camera_rig(p.render.cameras["FluidCubeShake"], 6, 16))
     views = [0, 1, 3, 4]
     torch.manual_seed(0)
-    model = PixelNeRF(32, 3, combine_block, 2, 1.0, carve_above=0.02, compute_dtype=compute_dtype).eval()
+    model = PixelNeRF(32, 3, combine_block, 2, 1.0, carve_above=0.02, compute_dtype=compute_dtype,
+                      view_frame=view_frame).eval()  # fmt: skip
     for blk in model.blocks:  # blocks start as the identity: make them count
         torch.nn.init.normal_(blk.fc1.weight, std=0.05)
     images = torch.rand(1, 4, 3, 16, 16)
@@ -380,6 +457,36 @@ def test_a_query_without_autograd_equals_the_autograd_one_bit_for_bit(monkeypatc
     for a, b in zip(ref, out, strict=True):
         assert torch.equal(a, b)
     assert ref[1].std() > 0  # a density that varies: the comparison is not of constants
+
+
+def test_the_view_frame_code_tells_a_views_branch_the_points_depth():
+    """With ``view_frame`` a view's branch sees where the point lies along that camera's
+    ray: two points on one ray of every input view share their features, and only the
+    per-view code separates them once the world-frame code is silenced."""
+    torch.manual_seed(0)
+    w2c = torch.eye(4)[None]
+    w2c[0, 2, 3] = -3.0  # one camera on the z axis, looking down -z at the origin
+    K = torch.tensor([[[16.0, 0.0, 8.0], [0.0, 16.0, 8.0], [0.0, 0.0, 1.0]]])
+    images, masks = torch.rand(1, 1, 3, 16, 16), torch.zeros(1, 1, 16, 16, dtype=torch.long)
+    pts = torch.tensor([[[0.1, 0.1, 0.5], [0.16, 0.16, -1.0]]])  # depths 2.5 and 4: the same pixel
+    for view_frame in (False, True):
+        model = PixelNeRF(16, 2, 1, 2, 1.0, view_frame=view_frame).eval()
+        with torch.no_grad():
+            model.lin_in.weight.zero_()  # the world-frame code says nothing
+            feats = model.encode(images, masks)
+            _, sigma, _ = model.query(feats, w2c, K, (16, 16), pts)
+        uv, _ = project_points(pts, w2c, K)
+        torch.testing.assert_close(uv[0, 0, 0], uv[0, 0, 1])
+        assert (sigma[0, 0] != sigma[0, 1]) == view_frame
+    # and the switch enters the training config only when on (earlier checkpoints stay valid)
+    p = load_params(REPO / "params.yaml")
+    from intphys.perception.train import training_config
+
+    assert "view_frame" not in training_config(dataclasses.replace(p, perception=dataclasses.replace(
+        p.perception, view_frame=False)), "FluidPour", 64, 64)["perception"]  # fmt: skip
+    on = dataclasses.replace(p, perception=dataclasses.replace(p.perception, view_frame=True))
+    assert training_config(on, "FluidPour", 64, 64)["perception"]["view_frame"] is True
+    assert build_model(on.perception.sizes["tiny"], on.perception, "FluidPour").lin_view is not None
 
 
 def test_compute_dtype_enters_the_training_config_only_when_not_float32(synthetic, tmp_path):

@@ -74,22 +74,30 @@ class Batch:
 
 def make_batch(
     source: FrameSource, refs: list[FrameRef], input_views: tuple[int, ...], rays: int, foreground: float,
-    rng: np.random.Generator,
+    rng: np.random.Generator, patches: int = 0, patch: int = 0,
 ) -> Batch:  # fmt: skip
-    """Input images of each frame and ``rays`` random rays of its target views, a share
-    ``foreground`` of them through pixels whose mask is not background."""
+    """Input images of each frame and ``rays`` rays of its target views: ``patches``
+    square patches of ``patch`` pixels a side last (each row by row; for the patch SSIM
+    loss), random rays before them, a share ``foreground`` of both through (or centred
+    on) pixels whose mask is not background."""
     targets = [v for v in range(source.views) if v not in input_views]
+    if patches and not patch <= min(source.height, source.width):
+        raise ValueError(f"patches of {patch} pixels do not fit {source.width} x {source.height} images")
     imgs, masks, pix, views, cols, labs = [], [], [], [], [], []
     for ref in refs:
         rgb, mask = source.get(ref)
         imgs.append(rgb[list(input_views)])
         masks.append(mask[list(input_views)])
         tmask = mask[targets]  # (T, H, W)
-        n_fg = int(round(rays * foreground))
         fg = np.flatnonzero(tmask.ravel() > 0)
+        single = rays - patches * patch * patch
+        n_fg = int(round(single * foreground))
         pick_fg = rng.choice(fg, n_fg) if len(fg) and n_fg else np.zeros(0, int)
-        pick = np.concatenate([pick_fg, rng.integers(0, tmask.size, rays - len(pick_fg))])
+        pick = np.concatenate([pick_fg, rng.integers(0, tmask.size, single - len(pick_fg))])
         t, r, c = np.unravel_index(pick, tmask.shape)
+        if patches:
+            pt, pr, pc = patch_pixels(tmask, fg, patches, patch, foreground, rng)
+            t, r, c = np.concatenate([t, pt]), np.concatenate([r, pr]), np.concatenate([c, pc])
         v = np.asarray(targets)[t]
         pix.append(np.stack([c, r], -1))
         views.append(v)
@@ -104,3 +112,23 @@ def make_batch(
         rgb=torch.from_numpy(np.stack(cols)).float() / 255.0,
         labels=torch.from_numpy(np.stack(labs)).long(),
     )
+
+
+def patch_pixels(
+    tmask: np.ndarray, fg: np.ndarray, patches: int, patch: int, foreground: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(target, row, column) of every pixel of ``patches`` square patches of the target
+    views' masks ``tmask`` (T, H, W), each row by row, inside the image; each centred,
+    with probability ``foreground``, on a random pixel of ``fg`` (flat indices of its
+    foreground), else anywhere."""
+    _, h, w = tmask.shape
+    dr, dc = np.divmod(np.arange(patch * patch), patch)
+    out = []
+    for _ in range(patches):
+        if len(fg) and rng.random() < foreground:
+            t, r, c = np.unravel_index(rng.choice(fg), tmask.shape)
+            r0, c0 = min(max(r - patch // 2, 0), h - patch), min(max(c - patch // 2, 0), w - patch)
+        else:
+            t, r0, c0 = rng.integers(0, tmask.shape[0]), rng.integers(0, h - patch + 1), rng.integers(0, w - patch + 1)
+        out.append((np.full(patch * patch, t), r0 + dr, c0 + dc))
+    return tuple(np.concatenate(a) for a in zip(*out, strict=True))

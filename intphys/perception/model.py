@@ -83,10 +83,16 @@ def positional_encoding(x: torch.Tensor, frequencies: int, scale: float) -> torc
     return torch.cat([x, torch.sin(ang).flatten(-2), torch.cos(ang).flatten(-2)], -1)
 
 
+def camera_frame(points: torch.Tensor, world_to_camera: torch.Tensor) -> torch.Tensor:
+    """points (B, P, 3) and cameras (V, 4, 4) -> the points in each camera's frame (B, V,
+    P, 3), the contract's (OpenGL) axes: x right, y up, the camera looking down -z."""
+    return torch.einsum("vij,bpj->bvpi", world_to_camera[:, :3, :3], points) + world_to_camera[None, :, None, :3, 3]
+
+
 def project_points(points: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """points (B, P, 3), cameras (V, 4, 4) and (V, 3, 3) -> pixel coordinates (B, V, P, 2)
     as (column, row) and depth (B, V, P), in the data contract's convention."""
-    q = torch.einsum("vij,bpj->bvpi", world_to_camera[:, :3, :3], points) + world_to_camera[None, :, None, :3, 3]
+    q = camera_frame(points, world_to_camera)
     x, y, z = q[..., 0], -q[..., 1], -q[..., 2]
     zs = z.clamp_min(1e-6)
     col = K[None, :, None, 0, 0] * x / zs + K[None, :, None, 0, 2]
@@ -172,7 +178,7 @@ class PixelNeRF(nn.Module):
     def __init__(
         self, width: int, blocks: int, combine_block: int, pe_frequencies: int, pe_scale: float,
         encoder_weights: str | None = None, carve_above: float | None = None,
-        compute_dtype: torch.dtype = torch.float32,
+        compute_dtype: torch.dtype = torch.float32, view_frame: bool = False,
     ) -> None:  # fmt: skip
         super().__init__()
         self.carve_above = carve_above
@@ -184,6 +190,11 @@ class PixelNeRF(nn.Module):
         self.pe_frequencies, self.pe_scale, self.combine_block = pe_frequencies, pe_scale, combine_block
         d_in = 3 + 6 * pe_frequencies
         self.lin_in = nn.Linear(d_in, width)
+        # pixelNeRF encodes the point in each input view's camera frame: a view's branch
+        # then knows the point's depth along that camera's ray, which its pixel's feature
+        # (the first surface the ray meets) alone does not say. The world-frame code
+        # stays beside it (the cameras are fixed; it places the table and the walls).
+        self.lin_view = nn.Linear(d_in, width) if view_frame else None
         # Image features enter each block before the views are pooled (pixelNeRF's lin_z).
         # A linear map commutes with bilinear sampling (its weights sum to one), so it is
         # applied to the feature maps, as a 1x1 convolution, before sampling: the same
@@ -237,11 +248,13 @@ class PixelNeRF(nn.Module):
         width, height = image_size
         uv, _ = project_points(points, world_to_camera, K)
         z = sample_features(feats, uv, width, height)  # (B, V, P, combine_block * W)
+        q = camera_frame(points, world_to_camera) if self.lin_view is not None else None
         if torch.is_grad_enabled():
-            out = self._mlp(points, z)
+            out = self._mlp(points, z, q)
         else:  # the same rows, fewer at a time: a slice's activations stay in the core's cache
             rows = max(64, QUERY_ELEMENTS // (z.shape[1] * self.width))
-            out = torch.cat([self._mlp(points[:, s : s + rows], z[:, :, s : s + rows])
+            out = torch.cat([self._mlp(points[:, s : s + rows], z[:, :, s : s + rows],
+                                       None if q is None else q[:, :, s : s + rows])
                              for s in range(0, points.shape[1], rows)], 1)  # fmt: skip
         sigma = F.softplus(out[..., 3] - 1.0)
         if self.carve_above is not None:
@@ -250,13 +263,16 @@ class PixelNeRF(nn.Module):
             sigma = sigma * torch.where(points[..., 2] > self.carve_above, hull, torch.ones_like(hull))
         return torch.sigmoid(out[..., :3]), sigma, out[..., 4:]
 
-    def _mlp(self, points: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The fully connected ResNet: points (B, P, 3) and their sampled features z (B,
-        V, P, C) -> the head's outputs (B, P, 4 + N_LABELS), float32. Without autograd
-        the blocks work in place (``ResnetBlock.forward_``: the same values)."""
+    def _mlp(self, points: torch.Tensor, z: torch.Tensor, q: torch.Tensor | None = None) -> torch.Tensor:
+        """The fully connected ResNet: points (B, P, 3), their sampled features z (B, V,
+        P, C) and, with ``view_frame``, the points in each view's camera frame q (B, V, P,
+        3) -> the head's outputs (B, P, 4 + N_LABELS), float32. Without autograd the
+        blocks work in place (``ResnetBlock.forward_``: the same values)."""
         grad = torch.is_grad_enabled()
         with self.autocast():
             h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))[:, None]  # (B, 1, P, W)
+            if self.lin_view is not None:
+                h = h + self.lin_view(positional_encoding(q, self.pe_frequencies, self.pe_scale))  # (B, V, P, W)
             for i, block in enumerate(self.blocks):
                 if i == self.combine_block:
                     h = h.mean(1)  # pool the views
@@ -279,5 +295,5 @@ def build_model(size, perception, scene: str) -> PixelNeRF:
     return PixelNeRF(
         size.width, size.blocks, size.combine_block, perception.pe_frequencies, perception.pe_scale,
         perception.encoder_weights or None, carve_above=CARVE_ABOVE if perception.mask_carving[scene] else None,
-        compute_dtype=getattr(torch, size.compute_dtype),
+        compute_dtype=getattr(torch, size.compute_dtype), view_frame=perception.view_frame,
     )  # fmt: skip

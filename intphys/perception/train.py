@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from intphys.config import Params
+from intphys.config import SSIM_WINDOW, Params
 from intphys.perception.data import Batch, FrameRef, FrameSource, make_batch
 from intphys.perception.model import PixelNeRF, build_model, label_to_class
 from intphys.perception.rays import box_interval, pixel_rays, render_rays
@@ -41,11 +42,17 @@ def training_config(p: Params, scene: str, width: int, height: int) -> dict[str,
         per.pop(k)
     per["bounds"] = list(p.perception.bounds[scene])
     per["mask_carving"] = p.perception.mask_carving[scene]
+    if not per["view_frame"]:  # as every checkpoint before the key was trained: they stay valid
+        per.pop("view_frame")
     size = dataclasses.asdict(p.perception.sizes[p.scale])
     for k in RESUMABLE:
         size.pop(k)
     if size["compute_dtype"] == "float32":  # as every checkpoint before the key was trained: they stay valid
         size.pop("compute_dtype")
+    if size["ssim_weight"] == 0:  # L2 alone, as every checkpoint before the SSIM loss: they stay valid
+        for k in ("ssim_weight", "ssim_patches"):
+            size.pop(k)
+        per.pop("ssim_patch")
     return {
         "scene": scene,
         "seed": p.seed,
@@ -81,12 +88,57 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 # --- loss ----------------------------------------------------------------------------
+def gaussian_window(size: int, sigma: float = 1.5) -> torch.Tensor:
+    """A normalised 1D Gaussian of ``size`` taps."""
+    x = torch.arange(size, dtype=torch.float64) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    return (g / g.sum()).float()
+
+
+def patch_ssim(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW, sigma: float = 1.5) -> torch.Tensor:
+    """Mean SSIM of image patches a, b (N, p, p, C) in [0, 1]: Wang et al.'s statistics
+    under a separable Gaussian window, at every position where it fits inside the patch,
+    averaged over positions, channels and patches (the metric's, scikit-image's with
+    ``use_sample_covariance=False``, on an ``window``-tap window)."""
+    n, p, _, c = a.shape
+    g = gaussian_window(window, sigma).to(a)
+    x = torch.cat([a, b, a * a, b * b, a * b], -1).permute(0, 3, 1, 2)  # (N, 5C, p, p)
+    x = F.conv2d(x, g.view(1, 1, 1, -1).expand(5 * c, 1, 1, window), groups=5 * c)  # along columns
+    x = F.conv2d(x, g.view(1, 1, -1, 1).expand(5 * c, 1, window, 1), groups=5 * c)  # along rows
+    mu_a, mu_b, aa, bb, ab = x.split(c, 1)
+    c1, c2 = 0.01**2, 0.03**2
+    va, vb, cov = aa - mu_a**2, bb - mu_b**2, ab - mu_a * mu_b
+    s = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a**2 + mu_b**2 + c1) * (va + vb + c2))
+    return s.mean()
+
+
+def patch_ssim_naive(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW, sigma: float = 1.5) -> torch.Tensor:
+    """``patch_ssim`` window by window (reference)."""
+    g = gaussian_window(window, sigma).double()
+    w2 = g[:, None] * g[None, :]
+    vals = []
+    for k in range(a.shape[0]):
+        for ch in range(a.shape[-1]):
+            x, y = a[k, ..., ch].double(), b[k, ..., ch].double()
+            for i in range(a.shape[1] - window + 1):
+                for j in range(a.shape[2] - window + 1):
+                    px, py = x[i : i + window, j : j + window], y[i : i + window, j : j + window]
+                    mx, my = (w2 * px).sum(), (w2 * py).sum()
+                    vx, vy = (w2 * (px - mx) ** 2).sum(), (w2 * (py - my) ** 2).sum()
+                    cxy = (w2 * (px - mx) * (py - my)).sum()
+                    c1, c2 = 0.01**2, 0.03**2
+                    vals.append(((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2)))
+    return torch.stack(vals).mean().to(a.dtype)
+
+
 def batch_loss(
     model: PixelNeRF, batch: Batch, w2c: torch.Tensor, K: torch.Tensor, input_views: list[int],
     bounds: torch.Tensor, samples: int, label_weight: float, generator: torch.Generator | None,
-    fine_samples: int = 0,
+    fine_samples: int = 0, ssim_weight: float = 0.0, patches: int = 0, patch: int = 0,
 ) -> dict[str, torch.Tensor]:  # fmt: skip
-    """Photometric L2 and rendered-label cross-entropy on a batch's target rays."""
+    """Photometric L2 and rendered-label cross-entropy on a batch's target rays; with
+    ``ssim_weight``, plus that times 1 - SSIM of the ``patches`` patches of ``patch``
+    pixels that end each frame's rays (``make_batch``)."""
     feats = model.encode(batch.images, batch.masks)
     o, d = pixel_rays(batch.pixels, w2c[batch.views], K[batch.views])
     size = (batch.images.shape[-1], batch.images.shape[-2])
@@ -95,7 +147,14 @@ def batch_loss(
     rgb = torch.mean((out["rgb"] - batch.rgb) ** 2)
     target = label_to_class(batch.labels)
     label = -torch.log(out["labels"].gather(-1, target[..., None]).clamp_min(1e-6)).mean()
-    return {"rgb": rgb, "label": label, "total": rgb + label_weight * label}
+    losses = {"rgb": rgb, "label": label, "total": rgb + label_weight * label}
+    if ssim_weight > 0:
+        k = patches * patch * patch
+        shape = (-1, patch, patch, 3)
+        ssim = patch_ssim(out["rgb"][:, -k:].reshape(shape), batch.rgb[:, -k:].reshape(shape))
+        losses["ssim"] = 1.0 - ssim
+        losses["total"] = losses["total"] + ssim_weight * losses["ssim"]
+    return losses
 
 
 def background_colour(
@@ -283,11 +342,14 @@ class Trainer:
         return True
 
     # --- the loop ---------------------------------------------------------------
-    def loss(self, batch: Batch, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    def loss(self, batch: Batch, generator: torch.Generator | None, patches: int = 0) -> dict[str, torch.Tensor]:
+        """The batch's losses; the patch SSIM term over its last ``patches`` patches (none
+        in validation, whose batch is random rays, so the schedule follows the L2)."""
         pp = self.params.perception
+        weight = self.size.ssim_weight if patches else 0.0
         return batch_loss(self.model, batch, self.world_to_camera, self.intrinsics, self.input_views, self.bounds,
                           self.size.samples_per_ray, pp.label_loss_weight, generator,
-                          self.size.fine_samples_per_ray)  # fmt: skip
+                          self.size.fine_samples_per_ray, weight, patches, pp.ssim_patch)  # fmt: skip
 
     def validate(self) -> float:
         self.model.eval()
@@ -299,9 +361,11 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         pp = self.params.perception
         idx = self.rng.choice(len(self.train_frames), self.size.batch_frames, replace=False)
+        patches = self.size.ssim_patches if self.size.ssim_weight > 0 else 0
         batch = make_batch(self.source, [self.train_frames[i] for i in idx], pp.input_views,
-                           self.size.rays_per_frame, pp.foreground_fraction, self.rng)  # fmt: skip
-        losses = self.loss(batch.to(self.device), self.gen)
+                           self.size.rays_per_frame, pp.foreground_fraction, self.rng, patches,
+                           pp.ssim_patch)  # fmt: skip
+        losses = self.loss(batch.to(self.device), self.gen, patches)
         guarded_step(self.model, self.optimizer, losses, self.step, self.checkpoint)
         self.step += 1
         return {k: v.item() for k, v in losses.items()}
@@ -313,6 +377,8 @@ class Trainer:
             losses = self.train_step()
             row = {"train/loss": losses["total"], "train/rgb_mse": losses["rgb"], "train/psnr": psnr(losses["rgb"]),
                    "train/label_nll": losses["label"]}  # fmt: skip
+            if "ssim" in losses:
+                row["train/one_minus_ssim"] = losses["ssim"]
             if self.step % self.size.val_every == 0:  # on a fixed schedule, so a resumed run decides alike
                 val = self.validate()
                 self.scheduler.step(val)

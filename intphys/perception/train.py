@@ -100,7 +100,7 @@ def patch_ssim(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW, sigm
     under a separable Gaussian window, at every position where it fits inside the patch,
     averaged over positions, channels and patches (the metric's, scikit-image's with
     ``use_sample_covariance=False``, on an ``window``-tap window)."""
-    n, p, _, c = a.shape
+    c = a.shape[-1]
     g = gaussian_window(window, sigma).to(a)
     x = torch.cat([a, b, a * a, b * b, a * b], -1).permute(0, 3, 1, 2)  # (N, 5C, p, p)
     x = F.conv2d(x, g.view(1, 1, 1, -1).expand(5 * c, 1, 1, window), groups=5 * c)  # along columns
@@ -137,8 +137,8 @@ def batch_loss(
     fine_samples: int = 0, ssim_weight: float = 0.0, patches: int = 0, patch: int = 0,
 ) -> dict[str, torch.Tensor]:  # fmt: skip
     """Photometric L2 and rendered-label cross-entropy on a batch's target rays; with
-    ``ssim_weight``, plus that times 1 - SSIM of the ``patches`` patches of ``patch``
-    pixels that end each frame's rays (``make_batch``)."""
+    ``patches``, plus ``ssim_weight`` times 1 - SSIM of the ``patches`` patches of
+    ``patch`` pixels that end each frame's rays (``make_batch``)."""
     feats = model.encode(batch.images, batch.masks)
     o, d = pixel_rays(batch.pixels, w2c[batch.views], K[batch.views])
     size = (batch.images.shape[-1], batch.images.shape[-2])
@@ -148,7 +148,7 @@ def batch_loss(
     target = label_to_class(batch.labels)
     label = -torch.log(out["labels"].gather(-1, target[..., None]).clamp_min(1e-6)).mean()
     losses = {"rgb": rgb, "label": label, "total": rgb + label_weight * label}
-    if ssim_weight > 0:
+    if patches:
         k = patches * patch * patch
         shape = (-1, patch, patch, 3)
         ssim = patch_ssim(out["rgb"][:, -k:].reshape(shape), batch.rgb[:, -k:].reshape(shape))
@@ -346,10 +346,9 @@ class Trainer:
         """The batch's losses; the patch SSIM term over its last ``patches`` patches (none
         in validation, whose batch is random rays, so the schedule follows the L2)."""
         pp = self.params.perception
-        weight = self.size.ssim_weight if patches else 0.0
         return batch_loss(self.model, batch, self.world_to_camera, self.intrinsics, self.input_views, self.bounds,
                           self.size.samples_per_ray, pp.label_loss_weight, generator,
-                          self.size.fine_samples_per_ray, weight, patches, pp.ssim_patch)  # fmt: skip
+                          self.size.fine_samples_per_ray, self.size.ssim_weight, patches, pp.ssim_patch)  # fmt: skip
 
     def validate(self) -> float:
         self.model.eval()

@@ -8,19 +8,29 @@ with the allocator tuned as the dynamics stages tune it (``--default-allocator``
 defaults, to measure what the tuning is worth).
 
 With ``--train``, also a training step on the same graphs (forward, backward of a squared
-sum of the prediction, Adam), which the stages' wall time is mostly made of. With
+sum of the prediction, Adam), which the stages' wall time is mostly made of: training's
+path (padded to ``PAD_MULTIPLE`` where ``padded_training_exact``) against the plain
+modules, in alternating rounds on two copies, and whether their weights stay equal. With
 ``--turns K``, also the network averaged over K turns about the vertical axis, as the
 rollouts of the scenes with ``dynamics.frame_average: K`` run it. With ``--pad-compare``,
 the network step as the rollouts run it (the hidden width padded to a multiple of 8,
-``PAD_MULTIPLE``, the edges in receiver order for segment sums) against training's path
+``PAD_MULTIPLE``, the edges in receiver order for segment sums) against the plain path
 (unpadded, ``index_add_``), in alternating rounds of one run. With ``--bfloat16``,
 also the steps with their products in bfloat16 (``dynamics.rollout_dtype``), each beside
 the float32 step in the same run, with the bfloat16 step's difference from the float32
 one, relative to the size of one plain float32 step (the predictor's last layer drawn at
 random: it starts at zero).
 
+With ``--windows SCENE --points P --sim S`` instead, the stage's own training steps on
+that scene's windows (``Trainer.train_step``: two-step rollouts, the Chamfer and spacing
+losses, Adam; extracted points from an extract_points store): training's path against the
+plain modules, alternating step by step on two trainers of the same seed, and whether
+their weights stay equal.
+
     python benchmarks/bench_dynamics.py [--threads 2] [--repeats 30] [--default-allocator] [--train] [--turns 4]
                                         [--bfloat16] [--pad-compare]
+    python benchmarks/bench_dynamics.py --windows GranularPush --points data/points/GranularPush.zarr
+                                        --sim data/sim/GranularPush.zarr [--repeats 30]
 """
 
 from __future__ import annotations
@@ -73,20 +83,59 @@ def edge_products(edges: int, hidden: int, steps: int, repeats: int = 10) -> flo
     return (2 + steps) * best
 
 
-def train_step(model: DynamicsNet, g, repeats: int) -> float:
-    """Median seconds of forward, backward and an Adam step (on a copy of the model)."""
-    m = copy.deepcopy(model).train()
-    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)  # zero-initialised: no gradient would reach below it
-    opt = torch.optim.Adam(m.parameters(), 1e-4)
-    times = []
+def train_compare(model: DynamicsNet, g, repeats: int) -> tuple[dict[str, float], bool]:
+    """Median seconds of forward, backward and an Adam step, keyed by the path: the
+    training's (``raw_displacement``: padded where ``padded_training_exact``) and the
+    plain one (the modules as they are), on two copies of the model in alternating
+    rounds; and whether the copies' weights are still equal bit for bit after them."""
+    copies = {}
+    for name in ("training", "plain"):
+        m = copy.deepcopy(model).train()
+        # zero-initialised, the last layer would let no gradient reach below it
+        torch.nn.init.normal_(m.predictor[-1].weight, generator=torch.Generator().manual_seed(1), std=0.1)
+        if name == "plain":
+            m.raw_displacement = m.plain_displacement
+        copies[name] = (m, torch.optim.Adam(m.parameters(), 1e-4))
+    times = {name: [] for name in copies}
     for r in range(repeats + 3):
-        t0 = time.perf_counter()
-        opt.zero_grad()
-        m(g).square().sum().backward()
-        opt.step()
-        if r >= 3:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, (m, opt) in copies.items():
+            t0 = time.perf_counter()
+            opt.zero_grad()
+            m(g).square().sum().backward()
+            opt.step()
+            if r >= 3:
+                times[name].append(time.perf_counter() - t0)
+    (a, _), (b, _) = copies.values()
+    same = all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+    return {name: statistics.median(v) for name, v in times.items()}, same
+
+
+def windows_compare(scene_name: str, points: str, sim: str, steps: int) -> tuple[dict[str, float], bool]:
+    """Median seconds of the stage's training step on ``scene_name``'s own windows, keyed
+    by the path (training's, plain), alternating step by step on two trainers built
+    alike; and whether their weights are still equal bit for bit after ``steps`` each."""
+    from intphys.dynamics.data import load_episodes, split_trajectories
+    from intphys.dynamics.train import Trainer
+    from intphys.io.sim import open_sim
+    from intphys.points.store import open_points
+
+    p = load_params(ROOT / "params.yaml")
+    pts, sims = open_points(points, scene_name), open_sim(sim, scene_name)
+    train_ids, val_ids, _ = split_trajectories(sims, p.dynamics.sizes[p.scale].val_trajectories_per_setting)
+    train, val = load_episodes(pts, sims, train_ids), load_episodes(pts, sims, val_ids or train_ids)
+    trainers = {name: Trainer(p, scene_name, train, val, Path("unused.pt")) for name in ("training", "plain")}
+    plain = trainers["plain"].model
+    plain.raw_displacement = plain.plain_displacement  # instance attribute: shadows the method
+    times = {name: [] for name in trainers}
+    for r in range(steps + 2):
+        for name, t in trainers.items():
+            t0 = time.perf_counter()
+            t.train_step()
+            if r >= 2:  # warm-up
+                times[name].append(time.perf_counter() - t0)
+    a, b = (t.model for t in trainers.values())
+    same = all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+    return {name: statistics.median(v) for name, v in times.items()}, same
 
 
 def step_ms(step, repeats: int) -> float:
@@ -102,8 +151,8 @@ def step_ms(step, repeats: int) -> float:
 
 def pad_compare(model: DynamicsNet, g, rounds: int) -> dict:
     """Median seconds of the network step (no autograd) keyed by PAD_MULTIPLE (1: no
-    padding, which runs training's path; the module's own: the rollouts'), measured in
-    alternating rounds."""
+    padding, the plain path; the module's own: the rollouts'), measured in alternating
+    rounds."""
     pads = (1, model_module.PAD_MULTIPLE)
     times = {p: [] for p in pads}
     try:
@@ -138,11 +187,25 @@ def main() -> None:
     ap.add_argument("--turns", type=int, default=1, help="also time the network averaged over this many turns")
     ap.add_argument("--bfloat16", action="store_true", help="also time the steps with bfloat16 products")
     ap.add_argument("--pad-compare", action="store_true", help="also time the rollouts' path against training's")
+    ap.add_argument("--windows", metavar="SCENE", help="instead: training steps on this scene's own windows")
+    ap.add_argument("--points", help="with --windows: its extract_points store")
+    ap.add_argument("--sim", help="with --windows: its simulate store")
     args = ap.parse_args()
+    if args.windows and not (args.points and args.sim):
+        ap.error("--windows needs --points and --sim")
     torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and tune_allocator()
     p = load_params(ROOT / "params.yaml")
     d = p.dynamics
+    if args.windows:
+        exact = model_module.padded_training_exact(d.history, d.hidden, d.propagation_steps, args.threads)
+        t, same = windows_compare(args.windows, args.points, args.sim, args.repeats)
+        print(f"{args.windows}: training step on its windows, {args.threads} threads, allocator "
+              f"{'tuned' if tuned else 'glibc defaults'}: plain ({d.hidden} wide) -> training's path "
+              f"({padded_width(d.hidden) if exact else d.hidden} wide): {t['plain']:.3f} -> {t['training']:.3f} s "
+              f"({t['plain'] / t['training']:.2f}x, medians of {args.repeats} steps each, alternating); weights "
+              f"after {args.repeats + 2} steps each {'equal bit for bit' if same else 'DIFFERENT'}")
+        return
     torch.manual_seed(0)
     radius = 0.15
     model = DynamicsNet(d.history, d.hidden, d.propagation_steps, 0.03, radius).eval()
@@ -192,11 +255,16 @@ def main() -> None:
             print(line)
         if args.pad_compare:
             net, one, pad = pad_compare(model, g, args.repeats), 1, model_module.PAD_MULTIPLE
-            print(f"{nodes} nodes: network step, training's path ({d.hidden} wide, index_add_) -> rollouts' "
+            print(f"{nodes} nodes: network step, the plain path ({d.hidden} wide, index_add_) -> rollouts' "
                   f"({padded_width(d.hidden)} wide, receiver order): "
                   f"{1e3 * net[one]:.1f} -> {1e3 * net[pad]:.1f} ms ({net[one] / net[pad]:.2f}x)")
         if args.train:
-            print(f"{nodes} nodes: training step {1e3 * train_step(model, g, args.repeats):.1f} ms")
+            exact = model_module.padded_training_exact(d.history, d.hidden, d.propagation_steps, args.threads)
+            t, same = train_compare(model, g, args.repeats)
+            print(f"{nodes} nodes: training step, plain ({d.hidden} wide) -> training's path "
+                  f"({padded_width(d.hidden) if exact else d.hidden} wide): {1e3 * t['plain']:.1f} -> "
+                  f"{1e3 * t['training']:.1f} ms ({t['plain'] / t['training']:.2f}x); "
+                  f"weights after {args.repeats + 3} steps {'equal bit for bit' if same else 'DIFFERENT'}")
 
 
 if __name__ == "__main__":

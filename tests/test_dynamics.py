@@ -218,21 +218,40 @@ def test_pad_linear_gives_the_layer_itself_and_zero_channels():
     assert model_module.pad_linear(layer.weight, layer.bias, 6, [(11, 11)])[0] is layer.weight  # nothing to pad
 
 
-def test_a_padded_width_is_the_same_network_and_training_keeps_the_plain_one():
-    """hidden 30 rolls out 32 wide (``PAD_MULTIPLE``): the same outputs as Algorithm 1
-    written out at 30 and as the autograd path, which stays 30 wide, bit for bit the
-    modules' products (training is unchanged by the padding)."""
+@pytest.mark.parametrize("hidden", [30, 150])
+def test_a_padded_width_is_the_same_network_and_training_on_it_the_same_training(hidden: int):
+    """hidden 30 runs 32 wide, 150 152 (``PAD_MULTIPLE``). Training (autograd): the plain
+    modules' values and gradients bit for bit, over two-step windows with a rigid cube
+    and the optimiser's steps, padded where ``padded_training_exact`` finds this CPU
+    exact at that size (on the AVX2 CPU: 150, not 30). Rollouts (no autograd): the
+    outputs of Algorithm 1 written out."""
     assert model_module.padded_width(30) == 32 and model_module.padded_width(150) == 152
-    m = net(3, hidden=30)
-    torch.nn.init.normal_(m.predictor[-1].weight, std=0.1)
-    g = graph_of(toy_episode(seed=3), 2)
-    kept = m.padded_weights
-    m.padded_weights = lambda: pytest.fail("the autograd path padded")  # instance attribute: shadows the method
-    trained = m(g)  # autograd on: the 30-wide modules
-    del m.padded_weights
-    assert m.padded_weights == kept and trained.requires_grad
+    ep = toy_episode(seed=3)
+    padded, plain = net(3, hidden=hidden), net(3, hidden=hidden)
+    plain.raw_displacement = plain.plain_displacement  # instance attribute: shadows the method
+    calls, padded_path = [], padded.padded_train_displacement
+    padded.padded_train_displacement = lambda g: calls.append(g) or padded_path(g)
+    for m in (padded, plain):
+        torch.nn.init.normal_(m.predictor[-1].weight, generator=torch.Generator().manual_seed(1), std=0.1)
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-2) for m in (padded, plain)]
+    for windows in ([(0, 0), (0, 3)], [(0, 1), (0, 4)], [(0, 2)]):
+        losses = []
+        for m, opt in zip((padded, plain), opts, strict=True):
+            opt.zero_grad()
+            loss = windows_loss(m, [ep], windows, ST)["total"]
+            loss.backward()
+            losses.append(loss.detach())
+            opt.step()
+        assert torch.equal(*losses) and losses[0] > 0
+        for (name, a), b in zip(padded.named_parameters(), plain.parameters(), strict=True):
+            assert torch.equal(a.grad, b.grad), name
+            assert torch.equal(a, b), name
+    assert bool(calls) == model_module.padded_training_exact(2, hidden, 2, torch.get_num_threads())
+    del padded.padded_train_displacement
+    m, g = padded, graph_of(ep, 2)
+    trained = m(g)
     with torch.no_grad():
-        assert m.padded_weights()["edge_rest"][0][0].shape == (32, 32)
+        assert m.padded_weights()["edge_rest"][0][0].shape == (model_module.padded_width(hidden),) * 2
         rolled = m(g)
         torch.testing.assert_close(rolled, m.forward_naive(g), rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(rolled, trained.detach(), rtol=1e-5, atol=1e-6)

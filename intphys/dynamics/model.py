@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from intphys.dynamics.graph import CLASSES, EDGE_TYPES, SHAPE_CLASS, Graph
+from intphys.dynamics.graph import CLASSES, EDGE_TYPES, FLUID_CLASS, RIGID_CLASS, SHAPE_CLASS, Graph, radius_edges
 from intphys.perception.model import relu_
 from intphys.runtime import native_bfloat16
 
@@ -121,10 +121,10 @@ def gather_ends(nodes: torch.Tensor, bags: torch.Tensor, weight: torch.Tensor, b
 
 
 PAD_MULTIPLE = 8
-"""The hidden width the float32 rollouts' products run at is rounded up to this: 8
-float32 lanes of an AVX2 register. At the paper's 150 every (E, 150) x (150, 150)
-product ends its rows in a partial vector: a bare product ran at 80-90 GFLOP/s against
-115-117 at 152 on an AVX2 CPU, and the whole step 1.2-1.4x faster
+"""The hidden width the float32 products run at (rollouts; training where it is exact) is
+rounded up to this: 8 float32 lanes of an AVX2 register. At the paper's 150 every (E,
+150) x (150, 150) product ends its rows in a partial vector: a bare product ran at 80-90
+GFLOP/s against 115-117 at 152 on an AVX2 CPU, and the whole step 1.2-1.4x faster
 (benchmarks/bench_dynamics.py --pad-compare)."""
 
 
@@ -359,11 +359,21 @@ class DynamicsNet(nn.Module):
 
     def raw_displacement(self, g: Graph) -> torch.Tensor:
         """(N, 3) the state predictor's displacement of every node, before the known
-        shape motions and the rigid constraint are applied. Without autograd (rollouts,
-        validation) on the padded width (``padded_displacement``), which leaves the shape
-        nodes' at zero."""
-        if not torch.is_grad_enabled() and padded_width(self.hidden) != self.hidden:
+        shape motions and the rigid constraint are applied, on the padded width where
+        ``hidden`` is not a multiple of ``PAD_MULTIPLE``: with autograd (training) bit for
+        bit ``plain_displacement`` (``padded_train_displacement``), without (rollouts,
+        validation) in receiver order (``padded_displacement``, which leaves the shape
+        nodes' at zero)."""
+        if padded_width(self.hidden) == self.hidden:
+            return self.plain_displacement(g)
+        if not torch.is_grad_enabled():
             return self.padded_displacement(g)
+        if padded_training_exact(self.history, self.hidden, self.steps, torch.get_num_threads()):
+            return self.padded_train_displacement(g)
+        return self.plain_displacement(g)
+
+    def plain_displacement(self, g: Graph) -> torch.Tensor:
+        """``raw_displacement`` on the modules as they are, ``hidden`` wide."""
         v, e = self.node_features(g), self.edge_features(g)
         rec, snd, n = g.receivers, g.senders, g.nodes
         g_e = self.edge_rest(self.edge_in(v, rec, snd, e).relu_())
@@ -374,14 +384,57 @@ class DynamicsNet(nn.Module):
             h = torch.relu(self.prop_node(torch.cat([h, aggregate(g_l, rec, n)], 1))) + h  # residual, as DPI-Net
         return self.norm.displacement_inverse(self.predictor(h))
 
+    def padded_train_displacement(self, g: Graph) -> torch.Tensor:
+        """``plain_displacement`` with its products ``padded_width(hidden)`` wide, padded
+        inside autograd (``pad_linear`` on the parameters themselves), the same values and
+        gradients bit for bit (tests; 25 GranularPush training steps at the default size):
+        a padded zero adds an exact zero to every sum. Three things keep it exact: the
+        edges in their own order with ``index_add_``, as plain (the rollouts' receiver
+        order reorders the sums); the predictor's 3-wide last layer on a contiguous copy of
+        the ``hidden`` channels (a 152-deep product 3 wide rounds differently); and the
+        propagators padded anew at each of the L steps, so each step's gradient reaches
+        the parameter on its own, as in plain (one padded copy summed the L gradients in
+        another order). A retrain whose sums were reordered came out another model
+        (README), so nothing less than bit for bit is taken here: training runs it only
+        where ``padded_training_exact`` finds it so."""
+        hid, wide = self.hidden, padded_width(self.hidden)
+        node_in, edge_in = self.edge_in.receiver.in_features, self.edge_in.edge.in_features
+        h = [(hid, wide)]
+
+        def pad(layer: nn.Linear, segments: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor | None]:
+            return pad_linear(layer.weight, layer.bias, wide, segments)
+
+        def split(layer: SplitLinear, x: torch.Tensor, segments: list[tuple[int, int]],
+                  e: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+            w_rec, b_rec = pad(layer.receiver, segments)
+            w_edge = None if layer.edge is None else pad(layer.edge, [(edge_in, edge_in)])[0]
+            return split_linear(x, rec, snd, w_rec, b_rec, pad(layer.sender, segments)[0], w_edge, e)
+
+        def layers(x: torch.Tensor, modules: nn.Sequential) -> torch.Tensor:
+            for m in modules[::2]:  # its Linear layers, each followed by a ReLU
+                x = nn.functional.linear(x, *pad(m, h)).relu_()
+            return x
+
+        v, e = self.node_features(g), self.edge_features(g)
+        rec, snd, n = g.receivers, g.senders, g.nodes
+        g_e = layers(split(self.edge_in, v, [(node_in, node_in)], e).relu_(), self.edge_rest)
+        x = torch.cat([v, aggregate(g_e, rec, n)], 1)
+        h_n = layers(torch.relu(nn.functional.linear(x, *pad(self.node_in, [(node_in, node_in), (hid, wide)]))),
+                     self.node_rest)  # fmt: skip
+        g_l = g_e
+        for _ in range(self.steps):
+            g_l = split(self.prop_edge, h_n, h).addmm_(g_l, pad(self.prop_edge_self, h)[0].T).relu_()
+            x = torch.cat([h_n, aggregate(g_l, rec, n)], 1)
+            h_n = torch.relu(nn.functional.linear(x, *pad(self.prop_node, h + h))) + h_n  # residual, as DPI-Net
+        out = layers(h_n, self.predictor[:-1])[:, :hid].contiguous()
+        return self.norm.displacement_inverse(self.predictor[-1](out))
+
     def padded_displacement(self, g: Graph) -> torch.Tensor:
         """``raw_displacement`` run ``padded_width(hidden)`` wide (no autograd): every
         layer's weights get zero rows and columns (``pad_linear``), so the extra channels
         stay exactly zero and this is the same network, its sums in another order (tests).
-        The edges are taken in receiver order, for segment sums (``receiver_segments``).
-        Training keeps the 150-wide products and ``index_add_``, bit for bit what it was:
-        a retrain on the padded width, the same network to rounding, came out another
-        model (README)."""
+        The edges are taken in receiver order, for segment sums (``receiver_segments``),
+        which training does not do (``padded_train_displacement``)."""
         order, offsets = receiver_segments(g.receivers, g.nodes)
         g = dataclasses.replace(g, receivers=g.receivers[order], senders=g.senders[order])
         v, e = self.node_features(g), self.edge_features(g)
@@ -455,6 +508,38 @@ class DynamicsNet(nn.Module):
         shape = (g.cls == SHAPE_CLASS)[:, None]
         disp = torch.where(shape, g.next_disp, disp + g.next_disp)
         return rigid_project(g.pos, disp, g.instance)
+
+
+@functools.cache
+def padded_training_exact(history: int, hidden: int, steps: int, threads: int) -> bool:
+    """Whether ``padded_train_displacement`` gives ``plain_displacement``'s values and
+    gradients bit for bit on this CPU, for a network of this size on this many threads:
+    a padded zero adds an exact zero to a product's sums, but a reduction's vector tail
+    need not round alike (on an AVX2 CPU the column sums of a bias gradient at 30 wide
+    differ from 32 in the last bit; at 150 against 152 they agree). Probed once, on a
+    random graph of 400 nodes (11 neighbours each on average, 30 of them shape nodes, a
+    rigid body of 27; 4,254 edges), the global RNG left as it was."""
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(0.0, 1.0, (400, 3)).astype(np.float32)
+    rec, snd = radius_edges(pos, 0.2)
+    cls = np.full(400, FLUID_CLASS)
+    cls[:27], cls[-30:] = RIGID_CLASS, SHAPE_CLASS
+    keep = cls[rec] != SHAPE_CLASS  # shapes only send
+    instance = np.where(cls == RIGID_CLASS, 0, -1)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        net = DynamicsNet(history, hidden, steps, displacement_scale=0.03, radius=0.2)
+        nn.init.normal_(net.predictor[-1].weight, std=0.1)
+        x = torch.from_numpy(pos).requires_grad_(True)  # a fed-back step's positions carry gradients
+        edges = torch.from_numpy(rec[keep]), torch.from_numpy(snd[keep])
+        g = Graph(x, torch.randn(400, history, 3) * 0.01, torch.randn(400, 3) * 0.01, torch.from_numpy(cls),
+                  torch.from_numpy(instance), *edges, 370)  # fmt: skip
+        with torch.enable_grad():
+            runs = []
+            for path in (net.plain_displacement, net.padded_train_displacement):
+                out = path(g)
+                runs.append([out, *torch.autograd.grad(out.square().sum(), [x, *net.parameters()])])
+    return all(torch.equal(a, b) for a, b in zip(*runs, strict=True))
 
 
 def _turn(angle: float, like: torch.Tensor) -> torch.Tensor:

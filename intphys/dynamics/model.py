@@ -387,8 +387,8 @@ class DynamicsNet(nn.Module):
     def padded_train_displacement(self, g: Graph) -> torch.Tensor:
         """``plain_displacement`` with its products ``padded_width(hidden)`` wide, padded
         inside autograd (``pad_linear`` on the parameters themselves), the same values and
-        gradients bit for bit (tests; 25 GranularPush training steps at the default size):
-        a padded zero adds an exact zero to every sum. Three things keep it exact: the
+        gradients bit for bit (tests; a whole GranularPush training at the default size):
+        a padded zero adds an exact zero to a product's sums. Three things keep it exact: the
         edges in their own order with ``index_add_``, as plain (the rollouts' receiver
         order reorders the sums); the predictor's 3-wide last layer on a contiguous copy of
         the ``hidden`` channels (a 152-deep product 3 wide rounds differently); and the

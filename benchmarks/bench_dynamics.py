@@ -96,18 +96,14 @@ def train_compare(model: DynamicsNet, g, repeats: int) -> tuple[dict[str, float]
         if name == "plain":
             m.raw_displacement = m.plain_displacement
         copies[name] = (m, torch.optim.Adam(m.parameters(), 1e-4))
-    times = {name: [] for name in copies}
-    for r in range(repeats + 3):
-        for name, (m, opt) in copies.items():
-            t0 = time.perf_counter()
-            opt.zero_grad()
-            m(g).square().sum().backward()
-            opt.step()
-            if r >= 3:
-                times[name].append(time.perf_counter() - t0)
-    (a, _), (b, _) = copies.values()
-    same = all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
-    return {name: statistics.median(v) for name, v in times.items()}, same
+
+    def step(m: DynamicsNet, opt: torch.optim.Optimizer) -> None:
+        opt.zero_grad()
+        m(g).square().sum().backward()
+        opt.step()
+
+    times = alternating({name: functools.partial(step, *c) for name, c in copies.items()}, repeats, 3)
+    return times, same_weights(*(m for m, _ in copies.values()))
 
 
 def windows_compare(scene_name: str, points: str, sim: str, steps: int) -> tuple[dict[str, float], bool]:
@@ -126,16 +122,25 @@ def windows_compare(scene_name: str, points: str, sim: str, steps: int) -> tuple
     trainers = {name: Trainer(p, scene_name, train, val, Path("unused.pt")) for name in ("training", "plain")}
     plain = trainers["plain"].model
     plain.raw_displacement = plain.plain_displacement  # instance attribute: shadows the method
-    times = {name: [] for name in trainers}
-    for r in range(steps + 2):
-        for name, t in trainers.items():
+    times = alternating({name: t.train_step for name, t in trainers.items()}, steps, 2)
+    return times, same_weights(*(t.model for t in trainers.values()))
+
+
+def alternating(steps: dict, rounds: int, warmup: int) -> dict[str, float]:
+    """Median seconds of each named ``step()``, the steps called in turn, round after
+    round, the first ``warmup`` rounds not counted."""
+    times = {name: [] for name in steps}
+    for r in range(rounds + warmup):
+        for name, step in steps.items():
             t0 = time.perf_counter()
-            t.train_step()
-            if r >= 2:  # warm-up
+            step()
+            if r >= warmup:
                 times[name].append(time.perf_counter() - t0)
-    a, b = (t.model for t in trainers.values())
-    same = all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
-    return {name: statistics.median(v) for name, v in times.items()}, same
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
+def same_weights(a: DynamicsNet, b: DynamicsNet) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
 
 
 def step_ms(step, repeats: int) -> float:

@@ -310,12 +310,15 @@ def test_a_tiny_overfit_at_least_halves_the_loss(synthetic, tmp_path, compute_dt
     fixed = make_batch(tr.source, tr.train_frames, (0, 1), 256, 0.5, np.random.default_rng(5))
     with torch.no_grad():
         before = tr.loss(fixed, None)["total"].item()
-    for _ in range(80):
-        tr.train_step()
-    with torch.no_grad():
-        after = tr.loss(fixed, None)["total"].item()
+    for step in range(1, 81):  # halved by about step 30 in either dtype; stop there (bfloat16 is emulated
+        tr.train_step()        # on CPUs without its units, 0.5 s a step)
+        if step % 10 == 0:
+            with torch.no_grad():
+                after = tr.loss(fixed, None)["total"].item()
+            if after < 0.5 * before:
+                break
     assert all(q.dtype == torch.float32 for q in tr.model.parameters())  # master weights stay float32
-    assert after < 0.5 * before, (before, after)
+    assert after < 0.5 * before, (before, after, step)
 
 
 def test_resumed_training_reaches_the_same_weights(synthetic, tmp_path):

@@ -745,6 +745,10 @@ class DynamicsParams:
     """The shapes' points enter the graph thinned to one per cell of this side (0: all)."""
     spacing_weight: float
     """sigma of the spacing loss (paper: 10); 0 turns it off (the ablation)."""
+    spacing_reduction: dict[SceneName, Literal["sum", "mean"]]
+    """Per scene: the spacing loss summed over an object's points (the paper's L_s) or
+    divided by their count (the scale of the Chamfer's means, so Adam's second moment is
+    not set by its rare spikes: docs/dynamics.md)."""
     centroid_weight: dict[SceneName, dict[ScaleName, float]]
     """Weight of the centroid term: per object, the squared distance between the mean of
     its predicted points and the mean of its next extracted points (no correspondence
@@ -803,6 +807,7 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
+        _require(self.spacing_reduction, SCENES, f"{key}.spacing_reduction")  # values: checked by their type
         # per scene and scale; rollout_dtype's and base_motion's values are checked by their type (the loader)
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
                             ("frame_average", _positive), ("rollout_dtype", None), ("base_motion", None)):  # fmt: skip

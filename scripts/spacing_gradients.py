@@ -7,13 +7,15 @@ then Adam's second moment and the validation Chamfer.
     python scripts/spacing_gradients.py --scene GranularPush --points P --sim S \
         [--steps 300] [--spacing-weight 10] [--reduction sum|mean]
 
-``--reduction mean`` trains on the spacing loss divided by each object's point count (the
-scale of the Chamfer's means) instead of the paper's sum; it exists in this script only.
+``--reduction mean`` trains with ``dynamics.spacing_reduction: mean`` for the scene: the
+spacing loss divided by each object's point count (the scale of the Chamfer's means)
+instead of the paper's sum.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -48,15 +50,14 @@ def main() -> None:
     ap.add_argument("--reduction", choices=("sum", "mean"), default="sum")
     args = ap.parse_args()
     p = load_params(args.params)
+    reduction = {**p.dynamics.spacing_reduction, args.scene: args.reduction}
+    p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, spacing_reduction=reduction))
     tune_allocator(mmap=False)
     torch.set_num_threads(p.dynamics.threads)
     pts, sims = open_points(args.points, args.scene), open_sim(args.sim, args.scene)
     train_ids, val_ids, _ = split_trajectories(sims, p.dynamics.sizes[p.scale].val_trajectories_per_setting)
     train, val = load_episodes(pts, sims, train_ids), load_episodes(pts, sims, val_ids or train_ids)
     trainer = dyn_train.Trainer(p, args.scene, train, val, Path("unused.pt"), spacing_weight=args.spacing_weight)
-    if args.reduction == "mean":
-        paper = dyn_train.spacing_loss
-        dyn_train.spacing_loss = lambda x, d_min: paper(x, d_min) / max(len(x), 1)
     params = list(trainer.model.parameters())
     rows = []
     windows_loss = dyn_train.windows_loss

@@ -542,6 +542,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
         ),
         (
+            "dynamics.spacing_reduction.GranularPush",
+            "median",
+            "dynamics.spacing_reduction.GranularPush: expected one of 'sum', 'mean', got 'median'",
+        ),
+        (
             "points.cube_threshold.tiny",
             0.0,
             "points.cube_threshold.tiny: expected a number in (0, 1), got 0.0",

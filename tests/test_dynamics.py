@@ -551,6 +551,30 @@ def test_frame_loss_centroid_term_per_object_and_its_weight_in_the_total():
     assert float(on["centroid"]) > 0
 
 
+def test_spacing_reduction_mean_divides_each_objects_term_by_its_count_and_sum_keeps_the_config(params, tmp_path):
+    # fluid: two points 0.02 apart (each gap 0.06 under d_min 0.08); cube 0: three, one pair 0.05 apart
+    pos = torch.tensor([[0, 0, 0], [0.02, 0, 0], [5, 5, 5], [5.05, 5, 5], [6, 6, 6]], dtype=torch.float32)
+    labels = np.array([FLUID, FLUID, CUBE0, CUBE0, CUBE0], np.uint8)
+    ep = Episode("t", "Env1", "train", [(pos.numpy(), labels)] * 2, np.zeros((2, 1, 3), np.float32))
+    pred = PointState(pos, labels, torch.zeros(5, 2, 3))
+    fluid, cube = 2 * 0.06**2, 2 * 0.03**2  # the paper's sums, by hand
+    summed = frame_loss(pred, ep, 1, ST)["spacing"]
+    meaned = frame_loss(pred, ep, 1, dataclasses.replace(ST, spacing_mean=True))["spacing"]
+    assert float(summed) == pytest.approx(fluid + cube, rel=1e-5)
+    assert float(meaned) == pytest.approx(fluid / 2 + cube / 3, rel=1e-5)
+    # from the params: sum (the paper's) leaves the training config as before the key
+    epochs = {s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")}
+    p = small_params(params, epochs=epochs)
+    d = p.dynamics
+    q = dataclasses.replace(p, dynamics=dataclasses.replace(d, spacing_reduction={**d.spacing_reduction,
+                                                                                 "GranularPush": "mean"}))  # fmt: skip
+    plain, mean = Trainer(p, "GranularPush", [ep], [ep], tmp_path / "a.pt"), \
+        Trainer(q, "GranularPush", [ep], [ep], tmp_path / "b.pt")  # fmt: skip
+    assert "spacing_reduction" not in plain.config["dynamics"] and not plain.st.spacing_mean
+    assert mean.config["dynamics"]["spacing_reduction"] == "mean" and mean.st.spacing_mean
+    assert not Trainer(q, "FluidPour", [ep], [ep], tmp_path / "c.pt").st.spacing_mean  # per scene
+
+
 def test_losses_and_gradients_are_finite():
     ep, model = toy_episode(), net()
     loss = windows_loss(model, [ep], [(0, 0), (0, 3)], ST)

@@ -76,6 +76,8 @@ class StepSettings:
     """Precision of the network's products in a step (``DynamicsNet.forward``); training always float32."""
     domain: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """(low, high) corners of the box each predicted point is clamped into; None: no clamp (training)."""
+    spacing_mean: bool = False
+    """The spacing loss divided by each object's point count (``dynamics.spacing_reduction: mean``)."""
     tracked_history: bool = False
     """The points carry their own past displacements as history (the upper bound's tracked
     particles with ``particle_history: tracked``, DPI-Net's); else zero, as the extracted
@@ -93,6 +95,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
                         d.rollout_dtype[scene][p.scale],
                         (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None,
+                        d.spacing_reduction[scene] == "mean",
                         d.supervision == "particles" and d.particle_history[p.scale] == "tracked")  # fmt: skip
 
 
@@ -109,6 +112,9 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["base_motion"] = d["base_motion"][scene][p.scale]
     if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
         d.pop("base_motion")
+    d["spacing_reduction"] = d["spacing_reduction"][scene]
+    if d["spacing_reduction"] == "sum":  # the same
+        d.pop("spacing_reduction")
     noise, history = d.pop("particle_noise")[p.scale], d.pop("particle_history")[p.scale]
     if d["supervision"] == "particles":  # only there they act: ours' checkpoints stay valid
         d["particle_history"] = history
@@ -202,7 +208,8 @@ def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[
         if theirs.any():
             c = c + chamfer(pred.pos[mine], target[theirs])
             m = m + centroid_gap(pred.pos[mine], target[theirs])
-        s = s + spacing_loss(pred.pos[mine], st.d_min)
+        s_obj = spacing_loss(pred.pos[mine], st.d_min)
+        s = s + (s_obj / max(int((pred.labels == lab).sum()), 1) if st.spacing_mean else s_obj)
     return {"chamfer": c, "spacing": s, "centroid": m}
 
 

@@ -258,10 +258,10 @@ dynamics:
     FluidCubeShake: {tiny: 0.1, default: 0.08, paper: 0.08}
     GranularPush: {tiny: 0.1, default: 0.08, paper: 0.08}
   spacing_weight: 10.0              # sigma (paper: 10)
-  spacing_reduction:                # sum over an object's points (the paper's L_s) or mean (/ their count:
-    FluidPour: sum                  #   the Chamfer's scale; README, "the spacing loss")
-    FluidCubeShake: sum
-    GranularPush: sum
+  spacing_reduction:                # sum over an object's points (the paper's L_s) or mean (/ their count, the
+    FluidPour: {tiny: sum, default: sum, paper: sum}         #   Chamfer's scale: GranularPush's summed term came as
+    FluidCubeShake: {tiny: sum, default: sum, paper: sum}    #   spikes that slowed Adam; mean won its validation and
+    GranularPush: {tiny: mean, default: mean, paper: sum}    #   every test trajectory; README, "the spacing loss")
   centroid_weight:                  # |mean of an object's predicted points - mean of its next extracted points|^2,
     FluidPour: {tiny: 0.0, default: 0.0, paper: 0.0}         # weighted per object (0: the paper's loss; README:
     FluidCubeShake: {tiny: 10.0, default: 10.0, paper: 0.0}  # the shaken water followed its container only in part;

@@ -745,8 +745,8 @@ class DynamicsParams:
     """The shapes' points enter the graph thinned to one per cell of this side (0: all)."""
     spacing_weight: float
     """sigma of the spacing loss (paper: 10); 0 turns it off (the ablation)."""
-    spacing_reduction: dict[SceneName, Literal["sum", "mean"]]
-    """Per scene: the spacing loss summed over an object's points (the paper's L_s) or
+    spacing_reduction: dict[SceneName, dict[ScaleName, Literal["sum", "mean"]]]
+    """Per scene and scale: the spacing loss summed over an object's points (the paper's L_s) or
     divided by their count (the scale of the Chamfer's means, so Adam's second moment is
     not set by its rare spikes: docs/dynamics.md)."""
     centroid_weight: dict[SceneName, dict[ScaleName, float]]
@@ -807,10 +807,10 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
-        _require(self.spacing_reduction, SCENES, f"{key}.spacing_reduction")  # values: checked by their type
-        # per scene and scale; rollout_dtype's and base_motion's values are checked by their type (the loader)
+        # per scene and scale; the values of those without a check are checked by their type (the loader)
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
-                            ("frame_average", _positive), ("rollout_dtype", None), ("base_motion", None)):  # fmt: skip
+                            ("frame_average", _positive), ("rollout_dtype", None), ("base_motion", None),
+                            ("spacing_reduction", None)):  # fmt: skip
             table = getattr(self, name)
             _require(table, SCENES, f"{key}.{name}")
             for scene in SCENES:

@@ -288,6 +288,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     turns = {s: p.dynamics.frame_average[s][p.scale] for s in SCENES}
     averaged = ", ".join(f"over {k} turns on {s}" for s, k in turns.items() if k > 1)
     based = ", ".join(s for s in SCENES if p.dynamics.base_motion[s][p.scale] != "none")
+    meaned = ", ".join(s for s in SCENES if p.dynamics.spacing_reduction[s][p.scale] == "mean")
     low = ", ".join(s for s in SCENES if p.dynamics.rollout_dtype[s][p.scale] != "float32")
     cube_source = "the input views' masks' vote" if p.points.cube_labels == "masks" else "the field's label head"
     L = [
@@ -309,7 +310,9 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
-        f"{centroid or 'on no scene (the paper loss)'}; rollout steps averaged about the vertical axis "
+        f"{centroid or 'on no scene (the paper loss)'}; the spacing loss divided by each object's point count on "
+        f"{meaned or 'no scene'}, summed elsewhere (the paper's; `dynamics.spacing_reduction`); rollout steps "
+        f"averaged about the vertical axis "
         f"{averaged or 'on no scene'}; each object point moved with its nearest shape point and corrected by the "
         f"network on {based or 'no scene'} (`dynamics.base_motion`); rollout products in bfloat16 on "
         f"{low or 'no scene'} (`dynamics.rollout_dtype`{auto_note(p, 'dynamics.rollout_dtype.')}; training in "
@@ -345,7 +348,13 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
             L.append(f"| {s} | {SPLIT_NAMES[x]} | " + " | ".join(vals) + f" | {r['ours']['steps']} / "
                      f"{r['nerfdy']['steps']} |")  # fmt: skip
     if abl is not None:
+        d = p.dynamics
+        form = ("summed over each object's points (the paper's L_s)"
+                if d.spacing_reduction["GranularPush"][p.scale] == "sum" else
+                "divided by each object's point count (the Chamfer's scale)")  # fmt: skip
         L += ["", "## Ablation: the spacing loss (GranularPush)", "",
+              f"The loss as trained: sigma {d.spacing_weight:g} x L_s, d_min "
+              f"{d.spacing_d_min['GranularPush'][p.scale]:g}, {form} (`dynamics.spacing_reduction`).", "",
               "| split | with the spacing loss | without |", "|---|---|---|"]  # fmt: skip
         for x in SPLITS:
             vals = _bold_best([abl["with"][x], abl["without"][x]], 4, True)

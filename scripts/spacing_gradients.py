@@ -50,7 +50,8 @@ def main() -> None:
     ap.add_argument("--reduction", choices=("sum", "mean"), default="sum")
     args = ap.parse_args()
     p = load_params(args.params)
-    reduction = {**p.dynamics.spacing_reduction, args.scene: args.reduction}
+    table = p.dynamics.spacing_reduction
+    reduction = {**table, args.scene: {**table[args.scene], p.scale: args.reduction}}
     p = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, spacing_reduction=reduction))
     tune_allocator(mmap=False)
     torch.set_num_threads(p.dynamics.threads)

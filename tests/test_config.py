@@ -542,9 +542,9 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
         ),
         (
-            "dynamics.spacing_reduction.GranularPush",
+            "dynamics.spacing_reduction.GranularPush.default",
             "median",
-            "dynamics.spacing_reduction.GranularPush: expected one of 'sum', 'mean', got 'median'",
+            "dynamics.spacing_reduction.GranularPush.default: expected one of 'sum', 'mean', got 'median'",
         ),
         (
             "points.cube_threshold.tiny",

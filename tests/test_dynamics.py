@@ -564,15 +564,18 @@ def test_spacing_reduction_mean_divides_each_objects_term_by_its_count_and_sum_k
     assert float(meaned) == pytest.approx(fluid / 2 + cube / 3, rel=1e-5)
     # from the params: sum (the paper's) leaves the training config as before the key
     epochs = {s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")}
-    p = small_params(params, epochs=epochs)
-    d = p.dynamics
-    q = dataclasses.replace(p, dynamics=dataclasses.replace(d, spacing_reduction={**d.spacing_reduction,
-                                                                                 "GranularPush": "mean"}))  # fmt: skip
+    small = small_params(params, epochs=epochs)
+    p, q = (dataclasses.replace(small, dynamics=dataclasses.replace(small.dynamics, spacing_reduction={
+        s: {**v, "tiny": form if s == "GranularPush" else "sum"} for s, v in small.dynamics.spacing_reduction.items()}))
+        for form in ("sum", "mean"))  # fmt: skip
     plain, mean = Trainer(p, "GranularPush", [ep], [ep], tmp_path / "a.pt"), \
         Trainer(q, "GranularPush", [ep], [ep], tmp_path / "b.pt")  # fmt: skip
     assert "spacing_reduction" not in plain.config["dynamics"] and not plain.st.spacing_mean
     assert mean.config["dynamics"]["spacing_reduction"] == "mean" and mean.st.spacing_mean
     assert not Trainer(q, "FluidPour", [ep], [ep], tmp_path / "c.pt").st.spacing_mean  # per scene
+    # without the loss (the ablation) there is nothing to reduce: its config is the sum's
+    ablation = Trainer(q, "GranularPush", [ep], [ep], tmp_path / "d.pt", spacing_weight=0.0)
+    assert "spacing_reduction" not in ablation.config["dynamics"]
 
 
 def test_losses_and_gradients_are_finite():

@@ -113,6 +113,29 @@ def test_the_baselines_training_table_shows_the_summed_seconds_or_a_dash_when_un
     assert "| GranularPush | AE | 4800 | — |" in md and "None" not in md
 
 
+def test_the_ablation_section_names_the_form_of_the_spacing_loss_it_trained():
+    import dataclasses
+
+    from intphys.config import load_params
+    from intphys.report import render_report
+
+    from .conftest import REPO
+
+    p = load_params(REPO / "params.yaml")
+    perception, baselines, dynamics = _hand_made()
+    t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
+    abl = ablation_table({"ind": dyn_of(0.1), "ood": dyn_of(0.2)}, {"ind": dyn_of(0.15), "ood": dyn_of(0.1)})
+    train = {s: {m: {"train": {"steps": 1, "seconds": 1.0}} for m in ("nerfdy", "ae")} for s in SCENES}
+    table = p.dynamics.spacing_reduction
+    for form, words in (("sum", "summed over each object's points (the paper's L_s)"),
+                        ("mean", "divided by each object's point count")):  # fmt: skip
+        q = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, spacing_reduction={
+            **table, "GranularPush": {**table["GranularPush"], p.scale: form}}))  # fmt: skip
+        md = render_report(q, t1, roll, abl, None, claims(t1, roll, abl, None), train, [])
+        d_min = p.dynamics.spacing_d_min["GranularPush"][p.scale]
+        assert f"The loss as trained: sigma {p.dynamics.spacing_weight:g} x L_s, d_min {d_min:g}, {words}" in md
+
+
 def test_paired_ratio_against_the_naive_reference_and_by_hand():
     from intphys.metrics.paired import paired_ratio, paired_ratio_naive
 

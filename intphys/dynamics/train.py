@@ -95,7 +95,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
                         d.rollout_dtype[scene][p.scale],
                         (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None,
-                        d.spacing_reduction[scene] == "mean",
+                        d.spacing_reduction[scene][p.scale] == "mean",
                         d.supervision == "particles" and d.particle_history[p.scale] == "tracked")  # fmt: skip
 
 
@@ -112,8 +112,9 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["base_motion"] = d["base_motion"][scene][p.scale]
     if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
         d.pop("base_motion")
-    d["spacing_reduction"] = d["spacing_reduction"][scene]
-    if d["spacing_reduction"] == "sum":  # the same
+    d["spacing_reduction"] = d["spacing_reduction"][scene][p.scale]
+    weight = d["spacing_weight"] if spacing_weight is None else spacing_weight
+    if d["spacing_reduction"] == "sum" or weight == 0:  # the paper's, or no loss to reduce: checkpoints stay valid
         d.pop("spacing_reduction")
     noise, history = d.pop("particle_noise")[p.scale], d.pop("particle_history")[p.scale]
     if d["supervision"] == "particles":  # only there they act: ours' checkpoints stay valid

@@ -112,10 +112,6 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     d["base_motion"] = d["base_motion"][scene][p.scale]
     if d["base_motion"] == "none":  # the model as it was before the key: its checkpoints stay valid
         d.pop("base_motion")
-    d["spacing_reduction"] = d["spacing_reduction"][scene][p.scale]
-    weight = d["spacing_weight"] if spacing_weight is None else spacing_weight
-    if d["spacing_reduction"] == "sum" or weight == 0:  # the paper's, or no loss to reduce: checkpoints stay valid
-        d.pop("spacing_reduction")
     noise, history = d.pop("particle_noise")[p.scale], d.pop("particle_history")[p.scale]
     if d["supervision"] == "particles":  # only there they act: ours' checkpoints stay valid
         d["particle_history"] = history
@@ -123,6 +119,9 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
             d["particle_noise"] = noise
     if spacing_weight is not None:
         d["spacing_weight"] = spacing_weight
+    d["spacing_reduction"] = d["spacing_reduction"][scene][p.scale]
+    if d["spacing_reduction"] == "sum" or d["spacing_weight"] == 0:  # the paper's, or no loss: checkpoints stay valid
+        d.pop("spacing_reduction")
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
     for k in RESUMABLE:
         size.pop(k)
@@ -204,13 +203,13 @@ def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[
     target = torch.as_tensor(pts, device=pred.pos.device)
     c, s, m = zero, zero, zero
     for lab in np.unique(pred.labels):
-        mine = torch.as_tensor(pred.labels == lab, device=pred.pos.device)
+        mine = pred.pos[torch.as_tensor(pred.labels == lab, device=pred.pos.device)]  # at least one point
         theirs = torch.as_tensor(labels == lab, device=pred.pos.device)
         if theirs.any():
-            c = c + chamfer(pred.pos[mine], target[theirs])
-            m = m + centroid_gap(pred.pos[mine], target[theirs])
-        s_obj = spacing_loss(pred.pos[mine], st.d_min)
-        s = s + (s_obj / max(int((pred.labels == lab).sum()), 1) if st.spacing_mean else s_obj)
+            c = c + chamfer(mine, target[theirs])
+            m = m + centroid_gap(mine, target[theirs])
+        s_obj = spacing_loss(mine, st.d_min)
+        s = s + (s_obj / len(mine) if st.spacing_mean else s_obj)
     return {"chamfer": c, "spacing": s, "centroid": m}
 
 

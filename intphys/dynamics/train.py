@@ -204,10 +204,10 @@ def frame_loss(pred: PointState, ep: Episode, t: int, st: StepSettings) -> dict[
     c, s, m = zero, zero, zero
     for lab in np.unique(pred.labels):
         mine = pred.pos[torch.as_tensor(pred.labels == lab, device=pred.pos.device)]  # at least one point
-        theirs = torch.as_tensor(labels == lab, device=pred.pos.device)
-        if theirs.any():
-            c = c + chamfer(mine, target[theirs])
-            m = m + centroid_gap(mine, target[theirs])
+        theirs = target[torch.as_tensor(labels == lab, device=pred.pos.device)]
+        if len(theirs):
+            c = c + chamfer(mine, theirs)
+            m = m + centroid_gap(mine, theirs)
         s_obj = spacing_loss(mine, st.d_min)
         s = s + (s_obj / len(mine) if st.spacing_mean else s_obj)
     return {"chamfer": c, "spacing": s, "centroid": m}

@@ -25,7 +25,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from intphys.config import SCENES, load_params  # noqa: E402
@@ -33,6 +32,7 @@ from intphys.dynamics.data import load_episodes, split_trajectories  # noqa: E40
 from intphys.dynamics.evaluate import evaluate_split  # noqa: E402
 from intphys.dynamics.train import Trainer, step_settings  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
+from intphys.metrics.paired import paired_values  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
 
@@ -97,12 +97,15 @@ def main() -> None:
     for trivial in ("follow_shape", "static"):
         print(f"{trivial:>14} | {r['val'][trivial]['extracted']['chamfer_mean']:.5f} | "
               f"{r['ind'][trivial]['truth']['chamfer_mean']:.5f} / {r['ood'][trivial]['truth']['chamfer_mean']:.5f}")
-    fs = {s: np.array(r[s]["follow_shape"]["truth"]["per_trajectory"], float) for s in ("ind", "ood")}
-    print("geometric mean over the trajectories of each weights' ratio to follow_shape, InD / OoD:")
+    print("each weights' tests over follow_shape's (ratio of the means over the trajectories; trajectories won):")
     for name, w in out["weights"].items():
-        ratios = [np.exp(np.nanmean(np.log(np.array(w[s]["model"]["truth"]["per_trajectory"], float) / fs[s])))
-                  for s in ("ind", "ood")]  # fmt: skip
-        print(f"{name:>14} | {ratios[0]:.3f} / {ratios[1]:.3f}")
+        cells = []
+        for s in ("ind", "ood"):
+            a, b = paired_values(w[s]["trajectory_ids"],
+                                 w[s]["model"]["truth"]["per_trajectory"], r[s]["trajectory_ids"],
+                                 r[s]["follow_shape"]["truth"]["per_trajectory"])  # fmt: skip
+            cells.append(f"{a.mean() / b.mean():.3f} ({int((a < b).sum())} of {len(a)})")
+        print(f"{name:>14} | {cells[0]} / {cells[1]}")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from intphys.dynamics.data import load_episodes, split_trajectories  # noqa: E40
 from intphys.dynamics.evaluate import evaluate_split  # noqa: E402
 from intphys.dynamics.train import Trainer, step_settings  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
-from intphys.metrics.paired import paired_values  # noqa: E402
+from intphys.metrics.paired import compare  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
 
@@ -101,10 +101,8 @@ def main() -> None:
     for name, w in out["weights"].items():
         cells = []
         for s in ("ind", "ood"):
-            a, b = paired_values(w[s]["trajectory_ids"],
-                                 w[s]["model"]["truth"]["per_trajectory"], r[s]["trajectory_ids"],
-                                 r[s]["follow_shape"]["truth"]["per_trajectory"])  # fmt: skip
-            cells.append(f"{a.mean() / b.mean():.3f} ({int((a < b).sum())} of {len(a)})")
+            c = compare(w[s], "model", r[s], "follow_shape")
+            cells.append(f"{c['ratio']:.3f} ({c['wins']} of {c['trajectories']})")
         print(f"{name:>14} | {cells[0]} / {cells[1]}")
 
 

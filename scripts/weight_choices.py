@@ -37,6 +37,13 @@ from intphys.points.store import open_points  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
 
 
+def print_row(name: str, r: dict, predictor: str) -> None:
+    """One predictor's horizon means: validation to the extracted points, tests to the particles."""
+    print(f"{name:>14} | {r['val'][predictor]['extracted']['chamfer_mean']:.5f} | "
+          f"{r['ind'][predictor]['truth']['chamfer_mean']:.5f} / {r['ood'][predictor]['truth']['chamfer_mean']:.5f}",
+          flush=True)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", required=True, choices=SCENES)
@@ -88,15 +95,11 @@ def main() -> None:
     for name, state in copies.items():
         model.load_state_dict(state)
         out["weights"][name] = {s: evaluate_split(model, eps, st)[0] for s, eps in splits.items()}
-        r = out["weights"][name]
-        print(f"{name:>14} | {r['val']['model']['extracted']['chamfer_mean']:.5f} | "
-              f"{r['ind']['model']['truth']['chamfer_mean']:.5f} / {r['ood']['model']['truth']['chamfer_mean']:.5f}",
-              flush=True)  # fmt: skip
+        print_row(name, out["weights"][name], "model")
         (args.out / "choices.json").write_text(json.dumps(out, indent=1))
     r = next(iter(out["weights"].values()))
     for trivial in ("follow_shape", "static"):
-        print(f"{trivial:>14} | {r['val'][trivial]['extracted']['chamfer_mean']:.5f} | "
-              f"{r['ind'][trivial]['truth']['chamfer_mean']:.5f} / {r['ood'][trivial]['truth']['chamfer_mean']:.5f}")
+        print_row(trivial, r, trivial)
     print("each weights' tests over follow_shape's (ratio of the means over the trajectories; trajectories won):")
     for name, w in out["weights"].items():
         cells = []

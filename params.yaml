@@ -290,14 +290,18 @@ dynamics:
   lr_factor: 0.2                    # reduce by 80% ...
   lr_patience: 3                    # ... after 3 validation checks without improvement
   sizes:
-    tiny: {epochs: {FluidPour: 2, FluidCubeShake: 2, GranularPush: 2}, batch_size: 2, learning_rate: 1.0e-3,
+    tiny: {epochs: {FluidPour: 2, FluidCubeShake: 2, GranularPush: 2}, batch_size: 2,
+           learning_rate: {FluidPour: 1.0e-3, FluidCubeShake: 1.0e-3, GranularPush: 1.0e-3},
            window_stride: 1, val_every: 10, checkpoint_every: 10,
            val_trajectories_per_setting: 0}   # tiny: one training trajectory per setting
-    default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 10}, batch_size: 4, learning_rate: 5.0e-4,
+    default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 10}, batch_size: 4,
+              learning_rate: {FluidPour: 2.5e-4, FluidCubeShake: 5.0e-4, GranularPush: 5.0e-4},  # FluidPour's
+                                    #   by its validation rollouts with two seeds (README)
               window_stride: 1, val_every: 250, checkpoint_every: 50,
               val_trajectories_per_setting: 1}  # GranularPush 10, not 20, since its spacing loss is a mean:
                                     #   the same rollouts and validation in half the time (README)
-    paper: {epochs: {FluidPour: 20, FluidCubeShake: 30, GranularPush: 40}, batch_size: 4, learning_rate: 1.0e-4,
+    paper: {epochs: {FluidPour: 20, FluidCubeShake: 30, GranularPush: 40}, batch_size: 4,
+            learning_rate: {FluidPour: 1.0e-4, FluidCubeShake: 1.0e-4, GranularPush: 1.0e-4},
             window_stride: 1, val_every: 2000, checkpoint_every: 2000,
             val_trajectories_per_setting: 5}
   preview:

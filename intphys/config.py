@@ -687,8 +687,10 @@ class DynamicsSizeParams:
     """Passes over the training windows (paper: 20, 30, 40)."""
     batch_size: int
     """Graphs (windows) per step (paper: 4)."""
-    learning_rate: float
-    """Adam's (paper: 1e-4)."""
+    learning_rate: dict[SceneName, float]
+    """Adam's, per scene (paper: 1e-4). At the default scale the rate never falls (three
+    stalled checks do not come in so few steps), so it sets how far the last weights
+    wander: FluidPour's are calmer at half the others' (README)."""
     window_stride: int
     """A training window starts at every this-many-th frame of a trajectory."""
     val_every: int
@@ -699,8 +701,11 @@ class DynamicsSizeParams:
     has too few) validates on a fixed subset of the training windows."""
 
     def _validate(self, key: str) -> None:
-        for name in ("batch_size", "learning_rate", "window_stride", "val_every", "checkpoint_every"):
+        for name in ("batch_size", "window_stride", "val_every", "checkpoint_every"):
             _positive(getattr(self, name), f"{key}.{name}")
+        _require(self.learning_rate, SCENES, f"{key}.learning_rate")
+        for scene, lr in self.learning_rate.items():
+            _positive(lr, f"{key}.learning_rate.{scene}")
         if self.val_trajectories_per_setting < 0:
             got = self.val_trajectories_per_setting
             raise ConfigError(f"{key}.val_trajectories_per_setting: expected an integer >= 0, got {got}")

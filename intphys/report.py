@@ -307,7 +307,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{size.compute_dtype}, as ours.",
         f"- Points: which cube a cube cell belongs to, from {cube_source} (`points.cube_labels: "
         f"{p.points.cube_labels}`).",
-        f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, "
+        f"- Dynamics (ours): epochs {dict(dsize.epochs)}, batch {dsize.batch_size}, Adam from "
+        f"{', '.join(f'{v:g} on {s}' for s, v in dsize.learning_rate.items())}, "
         f"{p.dynamics.rollout_steps}-step training rollouts, windows turned about the vertical axis on "
         f"{', '.join(s for s in SCENES if p.dynamics.rotation_augment[s]) or 'no scene'}; the centroid term "
         f"{centroid or 'on no scene (the paper loss)'}; the spacing loss divided by each object's point count on "

@@ -542,6 +542,11 @@ def test_integer_is_accepted_where_a_number_is_expected(tmp_path):
             "dynamics.base_motion.FluidCubeShake.default: expected one of 'none', 'nearest_shape', got 'nearest'",
         ),
         (
+            "dynamics.sizes.default.learning_rate.GranularPush",
+            0.0,
+            "dynamics.sizes.default.learning_rate.GranularPush: expected a number > 0, got 0.0",
+        ),
+        (
             "dynamics.spacing_reduction.GranularPush.default",
             "median",
             "dynamics.spacing_reduction.GranularPush.default: expected one of 'sum', 'mean', got 'median'",
@@ -719,6 +724,7 @@ def test_granular_region_outside_the_table(tmp_path, dotted, value):
         ("dynamics.rollout_dtype.FluidPour.tiny", "dynamics.rollout_dtype.FluidPour.tiny: missing"),
         ("dynamics.base_motion.GranularPush.tiny", "dynamics.base_motion.GranularPush.tiny: missing"),
         ("dynamics.base_motion", "dynamics.base_motion: missing"),
+        ("dynamics.sizes.default.learning_rate.FluidPour", "dynamics.sizes.default.learning_rate.FluidPour: missing"),
         ("points.cube_labels", "points.cube_labels: missing (expected one of 'head', 'masks')"),
         ("points.occupancy_threshold.GranularPush", "points.occupancy_threshold.GranularPush: missing"),
         ("points.cube_threshold.default", "points.cube_threshold.default: missing"),

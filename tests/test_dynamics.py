@@ -683,9 +683,9 @@ def test_tiny_overfit_halves_the_loss(params, tmp_path):
     ep = toy_episode(frames=6, resample=False)
     # 150 epochs, not fewer: at 60 the ratio sat near 0.5 and the outcome hung on the thread count.
     # Without the turns: the toy box slides along x only, and validation is not turned.
-    p = small_params(params, epochs={s: 150 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
-                     learning_rate=3e-3, batch_size=4, val_every=1000, checkpoint_every=1000,
-                     rotation_augment=False)  # fmt: skip
+    scenes = ("FluidPour", "FluidCubeShake", "GranularPush")
+    p = small_params(params, epochs={s: 150 for s in scenes}, learning_rate={s: 3e-3 for s in scenes},
+                     batch_size=4, val_every=1000, checkpoint_every=1000, rotation_augment=False)  # fmt: skip
     tr = Trainer(p, "FluidCubeShake", [ep], [ep], tmp_path / "d.pt")
     before = tr.validate()
     tr.run()
@@ -713,6 +713,16 @@ def test_resume_equals_uninterrupted(params, tmp_path):
     p = small_params(params, epochs={s: 2 for s in ("FluidPour", "FluidCubeShake", "GranularPush")},
                      batch_size=2, val_every=2, checkpoint_every=2)  # fmt: skip
     resumed_equals_uninterrupted(p, ep, val, tmp_path)
+
+
+def test_the_learning_rate_is_the_scenes_and_one_number_in_the_training_config(params, tmp_path):
+    ep = toy_episode(frames=4)
+    rates = {"FluidPour": 2e-4, "FluidCubeShake": 7e-4, "GranularPush": 5e-4}
+    p = small_params(params, epochs={s: 1 for s in rates}, learning_rate=rates)
+    for scene, lr in rates.items():
+        tr = Trainer(p, scene, [ep], [ep], tmp_path / f"{scene}.pt")
+        assert tr.optimizer.param_groups[0]["lr"] == lr
+        assert tr.config["size"]["learning_rate"] == lr  # a number, as in checkpoints made before the table
 
 
 def test_changed_config_refuses_to_resume(params, tmp_path):

@@ -125,6 +125,7 @@ def training_config(p: Params, scene: str, spacing_weight: float | None = None) 
     size = dataclasses.asdict(p.dynamics.sizes[p.scale])
     for k in RESUMABLE:
         size.pop(k)
+    size["learning_rate"] = size["learning_rate"][scene]  # one number, as before the table: checkpoints stay valid
     return {"scene": scene, "seed": p.seed, "scale": p.scale, "dynamics": _plain(d), "size": _plain(size)}
 
 
@@ -277,7 +278,7 @@ class Trainer:
         torch.manual_seed(p.seed)
         random.seed(p.seed)
         self.model = build_model(p, displacement_scale(self.train), self.scene).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.size.learning_rate[self.scene])
         # torch counts "bad" checks beyond the patience; the paper reduces on the 3rd
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, mode="min", factor=p.dynamics.lr_factor, patience=p.dynamics.lr_patience - 1

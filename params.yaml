@@ -295,8 +295,8 @@ dynamics:
            window_stride: 1, val_every: 10, checkpoint_every: 10,
            val_trajectories_per_setting: 0}   # tiny: one training trajectory per setting
     default: {epochs: {FluidPour: 4, FluidCubeShake: 3, GranularPush: 10}, batch_size: 4,
-              learning_rate: {FluidPour: 2.5e-4, FluidCubeShake: 5.0e-4, GranularPush: 5.0e-4},  # FluidPour's
-                                    #   by its validation rollouts with two seeds (README)
+              learning_rate: {FluidPour: 2.5e-4, FluidCubeShake: 2.5e-4, GranularPush: 5.0e-4},  # FluidPour's
+                                    #   and FluidCubeShake's by their validation rollouts with two seeds (README)
               window_stride: 1, val_every: 250, checkpoint_every: 50,
               val_trajectories_per_setting: 1}  # GranularPush 10, not 20, since its spacing loss is a mean:
                                     #   the same rollouts and validation in half the time (README)

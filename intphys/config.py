@@ -690,7 +690,7 @@ class DynamicsSizeParams:
     learning_rate: dict[SceneName, float]
     """Adam's, per scene (paper: 1e-4). At the default scale the rate never falls (three
     stalled checks do not come in so few steps), so it sets how far the last weights
-    wander: FluidPour's are calmer at half the others' (README)."""
+    wander: FluidPour's and FluidCubeShake's are calmer at half GranularPush's (README)."""
     window_stride: int
     """A training window starts at every this-many-th frame of a trajectory."""
     val_every: int
@@ -703,15 +703,14 @@ class DynamicsSizeParams:
     def _validate(self, key: str) -> None:
         for name in ("batch_size", "window_stride", "val_every", "checkpoint_every"):
             _positive(getattr(self, name), f"{key}.{name}")
-        _require(self.learning_rate, SCENES, f"{key}.learning_rate")
-        for scene, lr in self.learning_rate.items():
-            _positive(lr, f"{key}.learning_rate.{scene}")
         if self.val_trajectories_per_setting < 0:
             got = self.val_trajectories_per_setting
             raise ConfigError(f"{key}.val_trajectories_per_setting: expected an integer >= 0, got {got}")
-        _require(self.epochs, SCENES, f"{key}.epochs")
-        for scene, n in self.epochs.items():
-            _positive(n, f"{key}.epochs.{scene}")
+        for name in ("epochs", "learning_rate"):  # the per-scene tables
+            table = getattr(self, name)
+            _require(table, SCENES, f"{key}.{name}")
+            for scene, v in table.items():
+                _positive(v, f"{key}.{name}.{scene}")
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,10 @@ query, threshold, labels, farthest point sampling) on real frames of the render 
   estimate of a trained paper-size frame. Beside it, the floor of any exact extraction:
   the encoding alone plus a query of only the cells a trained field would keep (the
   default field's occupied share of its grid), with no hull, coarse pass or sampling.
+  And the floor's arithmetic: its products and convolutions counted by torch's
+  ``FlopCounterMode`` over this CPU's best product rate (a (4096 x 512) @ (512 x 512)
+  product, the MLP's shape), the time under which no implementation of the paper's
+  model runs a frame here, however its work is scheduled.
 
     python benchmarks/bench_points.py [--scene FluidCubeShake] [--frames 10] [--threads 2]
 """
@@ -27,10 +31,12 @@ import json
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -42,6 +48,9 @@ from intphys.points.extract import extract_frame, in_visual_hull, query_field  #
 from intphys.points.run import extract_settings, load_perception  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
 from intphys.runtime import native_bfloat16  # noqa: E402
+
+PRODUCT = (4096, 512, 512)
+"""m, k, n of the product whose best rate bounds the floor: the MLP's own shape."""
 
 
 def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, list[tuple]]:
@@ -55,6 +64,26 @@ def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, li
         times.append(time.perf_counter() - t0)
         out.append(res)
     return statistics.median(times), out
+
+
+def product_gflops(dtype: torch.dtype, bursts: int = 5) -> float:
+    """Best GFLOP/s of ``PRODUCT`` in ``dtype`` (2 FLOPs per multiply-add) over ``bursts``."""
+    m, k, n = PRODUCT
+    a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
+    best = 0.0
+    for _ in range(bursts):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            a @ b
+        best = max(best, 10 * 2 * m * k * n / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def counted_gflop(fn: Callable[[], object]) -> float:
+    """GFLOP of the products and convolutions ``fn`` runs, by torch's own counter."""
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        fn()
+    return counter.get_total_flops() / 1e9
 
 
 def main() -> None:
@@ -170,6 +199,15 @@ def main() -> None:
             f"s_per_frame_floor{k}": round(t_enc[name] + t_kept[name], 4),
             f"s_dense_query_of_the_grid{k}": round(query_s(m, pts), 3),
         })  # fmt: skip
+    # the floor's arithmetic: the same encoding and kept cells, counted, over the best product rate
+    gflop_encode = counted_gflop(lambda: big.encode_frame(rgb[frames[0], views], masks[frames[0], views]))
+    gflop_kept = counted_gflop(lambda: query_field(big, feats[big], *cams, rgb.shape[3:1:-1], kept, st.chunk))
+    paper.update({"gflop_encode": round(gflop_encode, 2), "gflop_query_of_the_occupied_cells": round(gflop_kept, 2)})
+    for name in models:
+        rate = product_gflops(getattr(torch, name))
+        k = "" if name == "float32" else f"_{name}"
+        paper[f"product_gflops{k}"] = round(rate, 1)
+        paper[f"s_per_frame_floor_at_the_product_rate{k}"] = round((gflop_encode + gflop_kept) / rate, 4)
     if "bfloat16" not in models:
         paper["bfloat16"] = "not timed: this CPU has no bfloat16 units (torch emulates them, about 100x slower)"
     report["paper"] = paper

@@ -45,8 +45,10 @@ from intphys.render.cameras import camera_rig  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
 
 
-def matmul_gflops(repeat: int) -> float:
-    a, b = torch.randn(4096, 512), torch.randn(512, 512)
+def matmul_gflops(repeat: int, dtype: torch.dtype = torch.float32) -> float:
+    """Best GFLOP/s of (4096 x 512) @ (512 x 512) products in ``dtype`` (2 FLOPs per
+    multiply-add; the MLP's shape) over ``repeat`` bursts of 10."""
+    a, b = torch.randn(4096, 512, dtype=dtype), torch.randn(512, 512, dtype=dtype)
     best = 0.0
     for _ in range(repeat):
         t0 = time.perf_counter()

@@ -41,6 +41,8 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_perception import matmul_gflops  # noqa: E402  (this folder is the script's sys.path[0])
+
 from intphys.config import load_params  # noqa: E402
 from intphys.perception.data import split_trajectories  # noqa: E402
 from intphys.perception.model import PixelNeRF  # noqa: E402
@@ -48,9 +50,6 @@ from intphys.points.extract import extract_frame, in_visual_hull, query_field  #
 from intphys.points.run import extract_settings, load_perception  # noqa: E402
 from intphys.render.store import open_render, read_cameras  # noqa: E402
 from intphys.runtime import native_bfloat16  # noqa: E402
-
-PRODUCT = (4096, 512, 512)
-"""m, k, n of the product whose best rate bounds the floor: the MLP's own shape."""
 
 
 def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, list[tuple]]:
@@ -64,19 +63,6 @@ def time_frames(model, rgb, masks, w2c, K, views, st, frames) -> tuple[float, li
         times.append(time.perf_counter() - t0)
         out.append(res)
     return statistics.median(times), out
-
-
-def product_gflops(dtype: torch.dtype, bursts: int = 5) -> float:
-    """Best GFLOP/s of ``PRODUCT`` in ``dtype`` (2 FLOPs per multiply-add) over ``bursts``."""
-    m, k, n = PRODUCT
-    a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
-    best = 0.0
-    for _ in range(bursts):
-        t0 = time.perf_counter()
-        for _ in range(10):
-            a @ b
-        best = max(best, 10 * 2 * m * k * n / (time.perf_counter() - t0) / 1e9)
-    return best
 
 
 def counted_gflop(fn: Callable[[], object]) -> float:
@@ -204,7 +190,7 @@ def main() -> None:
     gflop_kept = counted_gflop(lambda: query_field(big, feats[big], *cams, rgb.shape[3:1:-1], kept, st.chunk))
     paper.update({"gflop_encode": round(gflop_encode, 2), "gflop_query_of_the_occupied_cells": round(gflop_kept, 2)})
     for name in models:
-        rate = product_gflops(getattr(torch, name))
+        rate = matmul_gflops(5, getattr(torch, name))
         k = "" if name == "float32" else f"_{name}"
         paper[f"product_gflops{k}"] = round(rate, 1)
         paper[f"s_per_frame_floor_at_the_product_rate{k}"] = round((gflop_encode + gflop_kept) / rate, 4)

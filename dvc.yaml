@@ -485,6 +485,7 @@ stages:
       - dynamics.base_motion
       - dynamics.rollout_dtype
       - dynamics.domain_clamp
+      - dynamics.shape_walls
       - points.cube_labels
       - evaluate
     outs:

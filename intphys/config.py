@@ -769,6 +769,11 @@ class DynamicsParams:
     / ``domain_max``: the table top and walls the simulator holds its particles in), as
     the known shapes bound them; without it a point the network pushes through the table
     falls for ever. Rollouts only: training is unchanged."""
+    shape_walls: bool
+    """Rollouts keep the object points off the known shapes' walls (their boxes, at each
+    frame's pose): a point that would cross a wall stays at its face, a rigid object moves
+    by its largest correction (``intphys.dynamics.walls``). Off by default: measured on one
+    CPU's data only (README). Rollouts only: training is unchanged."""
     base_motion: dict[SceneName, dict[ScaleName, Literal["none", "nearest_shape"]]]
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the

@@ -318,7 +318,8 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"network on {based or 'no scene'} (`dynamics.base_motion`); rollout products in bfloat16 on "
         f"{low or 'no scene'} (`dynamics.rollout_dtype`{auto_note(p, 'dynamics.rollout_dtype.')}; training in "
         f"float32); rollout points {'held inside' if p.dynamics.domain_clamp else 'not held inside'} the "
-        f"simulation box (`dynamics.domain_clamp`).",
+        f"simulation box (`dynamics.domain_clamp`)"
+        f"{'; kept off the walls of the shapes (`dynamics.shape_walls`)' if p.dynamics.shape_walls else ''}.",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

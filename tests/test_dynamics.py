@@ -47,6 +47,7 @@ from intphys.dynamics.train import (
     step_settings,
     windows_loss,
 )
+from intphys.dynamics.walls import keep_off_walls, keep_off_walls_naive
 from intphys.labels import CUBE0, FLUID, cube_label
 from intphys.metrics.pointsets import (
     centroid_gap,
@@ -465,6 +466,90 @@ def test_domain_clamp_holds_rollouts_in_the_box_and_leaves_training_alone(params
     tr = Trainer(p, "FluidPour", [ep], [ep], tmp_path / "c.pt")
     assert tr.st.domain is None
     assert tr.config == Trainer(off, "FluidPour", [ep], [ep], tmp_path / "d.pt").config
+
+
+def container(centre_x: float, angle: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A FluidCubeShake-like open box as walls (shape 1: floor and four walls of a 1.3 x
+    1.3 x 1 container) and its world-from-shape pose, turned by ``angle`` about z."""
+    boxes = np.array([[1, 0, 0, 0.015, 0.66, 0.66, 0.015], [1, 0.645, 0, 0.515, 0.015, 0.66, 0.485],
+                      [1, -0.645, 0, 0.515, 0.015, 0.66, 0.485], [1, 0, 0.645, 0.515, 0.63, 0.015, 0.485],
+                      [1, 0, -0.645, 0.515, 0.63, 0.015, 0.485], [0, 0, 0, -0.5, 3, 3, 0.5]], np.float32)
+    pose = np.tile(np.eye(4, dtype=np.float32), (2, 1, 1))  # shape 0: the table, left to the domain clamp
+    pose[1, :3, :3] = rotation_z(angle)
+    pose[1, 0, 3] = centre_x
+    return boxes, pose
+
+
+def test_walls_stop_points_at_the_face_they_would_cross_and_leave_the_rest():
+    boxes, pose0 = container(0.0)
+    _, pose1 = container(0.05)  # the container moves +x by 0.05
+    old = np.array([[0.55, 0.0, 0.5],    # inside, moving out through the +x wall
+                    [-0.55, 0.2, 0.4],   # inside, moving a little: stays inside
+                    [0.68, 0.0, 0.5],    # just outside, the wall coming at it: pushed along
+                    [0.55, 0.0, 1.2],    # above the rim: passes over
+                    [0.0, 0.0, 0.2],     # inside, falling through the floor
+                    [0.0, 0.55, 0.5]], np.float32)  # inside, moving out through the +y wall
+    new = old + np.array([[0.3, 0, 0], [0.02, 0, 0], [0.0, 0, 0], [0.3, 0, 0], [0, 0, -0.3], [0, 0.3, 0]],
+                         np.float32)  # fmt: skip
+    labels = np.full(len(old), FLUID, np.uint8)
+    got = keep_off_walls(torch.as_tensor(old), torch.as_tensor(new), labels, boxes, pose0, pose1).numpy()
+    np.testing.assert_allclose(got[0], [0.05 + 0.63, 0.0, 0.5], atol=1e-6)  # at the wall's inner face
+    np.testing.assert_array_equal(got[1], new[1])
+    np.testing.assert_allclose(got[2], [0.05 + 0.66, 0.0, 0.5], atol=1e-6)  # at its outer face
+    np.testing.assert_array_equal(got[3], new[3])
+    np.testing.assert_allclose(got[4], [0.0, 0.0, 0.03], atol=1e-6)  # on the floor
+    np.testing.assert_allclose(got[5], [0.0, 0.63, 0.5], atol=1e-6)
+    np.testing.assert_allclose(got, keep_off_walls_naive(old, new, labels, boxes, pose0, pose1), atol=1e-5)
+
+
+def test_walls_move_a_rigid_object_whole_and_match_the_naive_reference_in_a_turned_frame():
+    rng = np.random.default_rng(3)
+    boxes, pose0 = container(0.2, angle=0.7)
+    _, pose1 = container(0.25, angle=0.75)
+    local = np.stack(np.meshgrid(*[np.linspace(-0.1, 0.1, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    cube = local + [0.45, 0.1, 0.5]  # near the +x wall, in the container's frame
+    fluid = rng.uniform([-0.6, -0.6, 0.05], [0.6, 0.6, 0.9], (200, 3))
+    old_local = np.concatenate([cube, fluid]).astype(np.float32)
+    old = (old_local @ pose0[1, :3, :3].T + pose0[1, :3, 3]).astype(np.float32)
+    step = np.concatenate([np.tile([[0.25, 0.0, 0.0]], (len(cube), 1)), rng.normal(0, 0.15, (200, 3))])
+    new = (old + step @ pose0[1, :3, :3].T).astype(np.float32)  # the cube driven into its wall
+    labels = np.r_[np.full(len(cube), CUBE0), np.full(200, FLUID)].astype(np.uint8)
+    got = keep_off_walls(torch.as_tensor(old), torch.as_tensor(new), labels, boxes, pose0, pose1).numpy()
+    ref = keep_off_walls_naive(old, new, labels, boxes, pose0, pose1)
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    shift = got[: len(cube)] - new[: len(cube)]
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[0], shift.shape), atol=1e-6)  # rigid: one translation
+    assert np.linalg.norm(shift[0]) > 0.05
+    inv = np.linalg.inv(pose1[1])
+    cube_local = got[: len(cube)] @ inv[:3, :3].T + inv[:3, 3]
+    assert cube_local[:, 0].max() <= 0.63 + 1e-5  # the whole cube inside the wall's inner face
+    moved = np.abs(got[len(cube):] - new[len(cube):]).max(1) > 0
+    assert 0 < moved.sum() < 200  # some fluid points stopped, most not
+
+
+def test_shape_walls_act_in_rollouts_only_and_load_with_the_episodes(params, tmp_path):
+    ep, model = toy_episode(frames=6, cube=False), net(2)
+    with torch.no_grad():  # every point pushed along +x, hard: through the box's +x wall
+        model.predictor[-1].bias.copy_(torch.tensor([10.0, 0.0, 0.0]))
+    boxes = np.array([[1, 0.6, 0.0, 0.25, 0.01, 1.0, 1.0]], np.float32)  # the toy box's +x wall, made tall
+    poses = np.tile(np.eye(4, dtype=np.float32), (ep.length, 2, 1, 1))
+    poses[:, 1, :3, 3] = ep.shapes[:, 0] - ep.shapes[0, 0]  # the box's shift per frame
+    walled = dataclasses.replace(ep, boxes=boxes, poses=poses)
+    free = rollout(model, walled, ST)
+    kept = rollout(model, walled, dataclasses.replace(ST, walls=True))
+    assert free[-1][0][:, 0].max() > 1.0
+    for f, (pts, _) in enumerate(kept):
+        assert (pts[:, 0] <= poses[f, 1, 0, 3] + 0.59 + 1e-5).all()  # never past the wall's inner face
+    np.testing.assert_array_equal(rollout(model, ep, dataclasses.replace(ST, walls=True))[-1][0], free[-1][0])
+    turned = rotate_episode(walled, rotation_z(0.5), 0.0)  # the walls turn with the episode
+    np.testing.assert_allclose(turned.poses[:, 1, :3, 3], walled.poses[:, 1, :3, 3] @ rotation_z(0.5).T, atol=1e-6)
+    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    assert not p.dynamics.shape_walls
+    on = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=True))
+    assert step_settings(on, "FluidCubeShake").walls and not step_settings(p, "FluidCubeShake").walls
+    tr = Trainer(on, "FluidPour", [ep], [ep], tmp_path / "c.pt")
+    assert not tr.st.walls
+    assert tr.config == Trainer(p, "FluidPour", [ep], [ep], tmp_path / "d.pt").config
 
 
 # --- the rigid constraint -------------------------------------------------------------

@@ -33,6 +33,11 @@ class Episode:
     the correspondence upper bound; None in the paper's setting."""
     shape_index: np.ndarray | None = None
     """(M,) which shape each of ``shapes``' points lies on; None: one shape."""
+    boxes: np.ndarray | None = None
+    """(B, 7) the shapes as boxes in their own frames (shape index, centre, half extents)."""
+    poses: np.ndarray | None = None
+    """(F, S, 4, 4) each shape's world-from-shape transform per frame (with ``boxes``:
+    the walls ``dynamics.shape_walls`` keeps rollout points off)."""
     _thinned: dict[float, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -80,10 +85,18 @@ def rotate_episode(ep: Episode, rot: np.ndarray, shape_spacing: float) -> Episod
 
     out = Episode(ep.traj_id, ep.setting, ep.split, [(turn(pts), lab) for pts, lab in ep.frames], turn(ep.shapes),
                   None if ep.truth is None else turn(ep.truth), ep.truth_labels,
-                  None if ep.track is None else turn(ep.track), ep.shape_index)  # fmt: skip
+                  None if ep.track is None else turn(ep.track), ep.shape_index, ep.boxes,
+                  None if ep.poses is None else turn_poses(ep.poses, rot))  # fmt: skip
     if shape_spacing > 0:
         out._thinned[shape_spacing] = turn(ep.graph_shapes(shape_spacing))
     return out
+
+
+def turn_poses(poses: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """World-from-shape transforms (..., 4, 4) of a world turned by ``rot`` (3, 3)."""
+    r = np.eye(4, dtype=poses.dtype)
+    r[:3, :3] = rot
+    return (r @ poses).astype(poses.dtype, copy=False)
 
 
 def thin_shape_points(pos: np.ndarray, shape_index: np.ndarray | None, spacing: float) -> np.ndarray:
@@ -151,7 +164,8 @@ def load_episodes(points: zarr.Group, sim: zarr.Group, ids: list[str] | None = N
     for tid in ids if ids is not None else trajectory_ids(sim):
         s = sim[f"trajectories/{tid}"]
         ep = Episode(tid, s.attrs["setting"], s.attrs["split"], read_points(points, tid), s["shapes/position"][...],
-                     shape_index=s["shapes/shape_index"][...])  # fmt: skip
+                     shape_index=s["shapes/shape_index"][...], boxes=s["shapes/boxes"][...],
+                     poses=s["shapes/pose"][...])  # fmt: skip
         if truth:
             ep.truth = s["particles/position"][...]
             ep.truth_labels = true_labels(s["particles/material"][...], s["particles/instance"][...])
@@ -176,4 +190,4 @@ def tracked_particles(ep: Episode, min_points: int) -> Episode:
     track = np.ascontiguousarray(ep.truth[:, rows_a])
     frames = [(track[f], labels) for f in range(len(track))]
     return Episode(ep.traj_id, ep.setting, ep.split, frames, ep.shapes, ep.truth, ep.truth_labels, track=track,
-                   shape_index=ep.shape_index)  # fmt: skip
+                   shape_index=ep.shape_index, boxes=ep.boxes, poses=ep.poses)  # fmt: skip

@@ -37,6 +37,7 @@ from intphys.config import Params
 from intphys.dynamics.data import Episode, rotate_episode, rotation_z
 from intphys.dynamics.graph import batch_graphs, build_graph
 from intphys.dynamics.model import DynamicsNet
+from intphys.dynamics.walls import keep_off_walls
 from intphys.metrics.pointsets import centroid_gap, chamfer, spacing_loss
 from intphys.perception.train import (
     TrainingError,
@@ -54,7 +55,7 @@ log = logging.getLogger("intphys.dynamics")
 RESUMABLE = ("epochs", "checkpoint_every")
 """Size params a checkpoint may resume under other values of: more epochs continue a run."""
 
-ROLLOUT_ONLY = ("frame_average", "rollout_dtype", "domain_clamp")
+ROLLOUT_ONLY = ("frame_average", "rollout_dtype", "domain_clamp", "shape_walls")
 """Dynamics params that change the rollouts but not training: left out of the training config."""
 
 
@@ -78,6 +79,8 @@ class StepSettings:
     """(low, high) corners of the box each predicted point is clamped into; None: no clamp (training)."""
     spacing_mean: bool = False
     """The spacing loss divided by each object's point count (``dynamics.spacing_reduction: mean``)."""
+    walls: bool = False
+    """Points kept off the shapes' walls (``intphys.dynamics.walls``); False: not (training)."""
     tracked_history: bool = False
     """The points carry their own past displacements as history (the upper bound's tracked
     particles with ``particle_history: tracked``, DPI-Net's); else zero, as the extracted
@@ -86,7 +89,7 @@ class StepSettings:
 
 def step_settings(p: Params, scene: str, spacing_weight: float | None = None) -> StepSettings:
     """The settings of a rollout step; the Trainer replaces ``turns`` by 1, ``dtype`` by
-    float32 and ``domain`` by None."""
+    float32, ``domain`` by None and ``walls`` by False."""
     d = p.dynamics
     sc = getattr(p.scenes, scene)
     return StepSettings(d.history, d.radius[scene][p.scale], d.spacing_d_min[scene][p.scale],
@@ -95,7 +98,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
                         d.rollout_dtype[scene][p.scale],
                         (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None,
-                        d.spacing_reduction[scene][p.scale] == "mean",
+                        d.spacing_reduction[scene][p.scale] == "mean", d.shape_walls,
                         d.supervision == "particles" and d.particle_history[p.scale] == "tracked")  # fmt: skip
 
 
@@ -177,9 +180,12 @@ def model_step(model: DynamicsNet, states: list[PointState], episodes: list[Epis
     disp = model(batch, st.turns, getattr(torch, st.dtype))
     out = []
     box = None if st.domain is None else [torch.tensor(c, dtype=disp.dtype, device=disp.device) for c in st.domain]
-    for s, sl in zip(states, slices, strict=True):
+    for s, sl, ep, t in zip(states, slices, episodes, times, strict=True):
         d = disp[sl]
         pos = s.pos + d
+        if st.walls and ep.boxes is not None and ep.poses is not None:  # before the box: a wall may stand at it
+            pos = keep_off_walls(s.pos, pos, s.labels, ep.boxes, ep.poses[t], ep.poses[t + 1])
+            d = pos - s.pos
         if box is not None:  # stopped at the wall; a tracked history sees the step that was taken
             pos = torch.minimum(torch.maximum(pos, box[0]), box[1])
             d = pos - s.pos
@@ -273,7 +279,7 @@ class Trainer:
         self.size = p.dynamics.sizes[p.scale]
         # trained on single steps (turned windows do the averaging's work); frame_average is for rollouts
         self.st = dataclasses.replace(step_settings(p, self.scene, self.spacing_weight), turns=1, dtype="float32",
-                                      domain=None)  # fmt: skip
+                                      domain=None, walls=False)  # fmt: skip
         self.config = training_config(p, self.scene, self.spacing_weight)
         torch.manual_seed(p.seed)
         random.seed(p.seed)

@@ -3,9 +3,10 @@
 The shapes are boxes whose states are known at every frame (the sim store's
 ``shapes/boxes`` and ``shapes/pose``). A learned step may carry an object point through a
 container's wall, and in an open-loop rollout nothing brings it back: a cube that left
-FluidCubeShake's container drifts on outside it (docs/dynamics.md). After each rollout
-step, every object point that ends beside a wall (within the box's extent along its two
-long axes) is kept on the side of the wall's mid-plane it started on, at the wall's face.
+FluidCubeShake's container drifts on outside it (README, the dynamics section). After
+each rollout step, every object point that ends beside a wall (within the box's extent
+along its two long axes) is kept on the side of the wall's mid-plane it started on, at
+the wall's face.
 A rigid object is moved as a whole, by the largest correction of its points, so it stays
 rigid. Boxes are walls across their thinnest axis only: a point that meets a box end-on is
 not stopped. The table (shape 0) is left to ``dynamics.domain_clamp``.

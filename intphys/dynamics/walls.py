@@ -33,11 +33,15 @@ def keep_off_walls(old: torch.Tensor, new: torch.Tensor, labels: np.ndarray, box
     world-from-shape transform at the two frames."""
     out = new.clone()
     dt, dev = new.dtype, new.device
+    poses0, poses1 = torch.as_tensor(pose0, dtype=dt, device=dev), torch.as_tensor(pose1, dtype=dt, device=dev)
+    old_local: dict[int, torch.Tensor] = {}  # the start points in each shape's frame: one per shape, not per wall
     for b in boxes[boxes[:, 0] > 0]:
         s, a = int(b[0]), int(np.argmin(b[4:7]))
         c, h = torch.as_tensor(b[1:4], dtype=dt, device=dev), torch.as_tensor(b[4:7], dtype=dt, device=dev)
-        p0, p1 = torch.as_tensor(pose0[s], dtype=dt, device=dev), torch.as_tensor(pose1[s], dtype=dt, device=dev)
-        q0, q1 = _local(old, p0) - c, _local(out, p1) - c
+        if s not in old_local:
+            old_local[s] = _local(old, poses0[s])
+        p1 = poses1[s]
+        q0, q1 = old_local[s] - c, _local(out, p1) - c  # out moves as walls stop points
         side = torch.where(q0[:, a] >= 0, 1.0, -1.0).to(dt)
         long_axes = [k for k in range(3) if k != a]
         beside = (q1[:, long_axes].abs() <= h[long_axes]).all(1)

@@ -240,7 +240,7 @@ def _bold_best(values: list[float | None], digits: int, low: bool) -> list[str]:
     return [f"**{_fmt(v, digits)}**" if v is not None and v == best else _fmt(v, digits) for v in values]
 
 
-def _paired(c: dict | None) -> str:
+def paired_cell(c: dict | None) -> str:
     """A paired comparison as "ratio [low, high], wins/trajectories"; "—" without one."""
     if c is None or c["ratio"] is None:
         return "—"
@@ -259,14 +259,14 @@ def paired_text(paired: dict) -> list[str]:
          "|---|---|---|---|---|"]  # fmt: skip
     for cell, c in paired["rollout"].items():
         scene, split = cell.split("/")
-        L.append(f"| {scene} | {SPLIT_NAMES[split]} | {_paired(c['static'])} | {_paired(c['follow_shape'])} | "
-                 f"{_paired(c['nerfdy'])} |")  # fmt: skip
+        L.append(f"| {scene} | {SPLIT_NAMES[split]} | {paired_cell(c['static'])} | {paired_cell(c['follow_shape'])} | "
+                 f"{paired_cell(c['nerfdy'])} |")  # fmt: skip
     if paired.get("ablation") is not None:
         L += ["", "| GranularPush | with the spacing loss / without |", "|---|---|"]
-        L += [f"| {SPLIT_NAMES[x]} | {_paired(paired['ablation'][x])} |" for x in SPLITS]
+        L += [f"| {SPLIT_NAMES[x]} | {paired_cell(paired['ablation'][x])} |" for x in SPLITS]
     if paired.get("wide_pusher") is not None:
         L += ["", "| pusher | ours / static | ours / follow_shape |", "|---|---|---|"]
-        L += [f"| {w[1:]}x | {_paired(v['static'])} | {_paired(v['follow_shape'])} |"
+        L += [f"| {w[1:]}x | {paired_cell(v['static'])} | {paired_cell(v['follow_shape'])} |"
               for w, v in paired["wide_pusher"].items()]  # fmt: skip
     return L
 
@@ -417,7 +417,7 @@ def claims_text(t1: dict, roll: dict, abl: dict | None, wide: dict | None, ok: d
         held = [SPLIT_NAMES[x] for x in SPLITS if ok["spacing_loss_helps"][x]]
         intervals = ""
         if paired is not None and paired.get("ablation") is not None:
-            shown = [f"{SPLIT_NAMES[x]} {_paired(paired['ablation'][x])}" for x in SPLITS]
+            shown = [f"{SPLIT_NAMES[x]} {paired_cell(paired['ablation'][x])}" for x in SPLITS]
             intervals = f" (with over without, paired: {'; '.join(shown)})"
         out.append(f"- *The spacing loss helps, more so OoD*: {'; '.join(parts)}; it helps in "
                    f"{', '.join(held) if held else 'neither split'}{intervals}.")  # fmt: skip
@@ -479,7 +479,7 @@ def upper_bound_report(scene: str, p: Params, table: dict, figure: str) -> str:
     for x in SPLITS:
         r = table[x]
         L.append(f"| {SPLIT_NAMES[x]} | " + " | ".join(_fmt(r[k], 4) for k, _ in UPPER_ROWS)
-                 + f" | {_paired(r['ours_over_upper'])} |")  # fmt: skip
+                 + f" | {paired_cell(r['ours_over_upper'])} |")  # fmt: skip
     L += ["", "The paired column: the ratio of the two means, its 95% bootstrap interval over the trajectories and "
           "the trajectories on which ours is lower.", "", f"![chamfer]({figure})", ""]  # fmt: skip
     return "\n".join(L)

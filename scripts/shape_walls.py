@@ -32,12 +32,8 @@ from intphys.dynamics.train import load_dynamics, step_settings  # noqa: E402
 from intphys.io.sim import open_sim  # noqa: E402
 from intphys.metrics.paired import compare  # noqa: E402
 from intphys.points.store import open_points  # noqa: E402
+from intphys.report import paired_cell  # noqa: E402
 from intphys.runtime import tune_allocator  # noqa: E402
-
-
-def _cell(c: dict | None) -> str:
-    return "—" if c is None or c["ratio"] is None else (
-        f"{c['ratio']:.3f} [{c['low']:.3f}, {c['high']:.3f}], {c['wins']} of {c['trajectories']}")  # fmt: skip
 
 
 def main() -> None:
@@ -58,9 +54,10 @@ def main() -> None:
     splits = {"val": load_episodes(points, sim, val_ids, truth=True),
               **{n: load_episodes(points, sim, ids, truth=True) for n, ids in tests.items()}}  # fmt: skip
     model = load_dynamics(ckpt, p, args.scene)
+    st0 = step_settings(p, args.scene)
     out: dict[str, dict] = {}
     for walls in (False, True):
-        st = dataclasses.replace(step_settings(p, args.scene), walls=walls)
+        st = dataclasses.replace(st0, walls=walls)
         t0 = time.perf_counter()
         with torch.no_grad():
             out["on" if walls else "off"] = {s: evaluate_split(model, eps, st)[0] for s, eps in splits.items()}
@@ -73,11 +70,11 @@ def main() -> None:
         off, on = out["off"][s], out["on"][s]
         row = [f"{s} ({tgt})"] + [f"{off[k][tgt]['chamfer_mean']:.5f}" for k in ("static", "follow_shape", "model")]
         row.append(f"{on['model'][tgt]['chamfer_mean']:.5f}")
-        row.append(_cell(compare(on, "model", off, "model", target=tgt)))
+        row.append(paired_cell(compare(on, "model", off, "model", target=tgt)))
         print(" | ".join(row))
         for trivial in ("static", "follow_shape"):
-            print(f"    over {trivial}: off {_cell(compare(off, 'model', off, trivial, target=tgt))}; "
-                  f"on {_cell(compare(on, 'model', off, trivial, target=tgt))}")  # fmt: skip
+            print(f"    over {trivial}: off {paired_cell(compare(off, 'model', off, trivial, target=tgt))}; "
+                  f"on {paired_cell(compare(on, 'model', off, trivial, target=tgt))}")  # fmt: skip
 
 
 if __name__ == "__main__":

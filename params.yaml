@@ -278,9 +278,10 @@ dynamics:
     GranularPush: {tiny: auto, default: auto, paper: float32}     #   for the CPU, where rollouts run); training float32
   domain_clamp: true                # rollouts keep object points inside the simulation box (the table top and
                                     #   walls); rollouts only, training unchanged (README)
-  shape_walls: false                # rollouts keep object points off the shapes' walls (a cube kept in its
-                                    #   container, water in its cup); rollouts only; better on every scene measured
-                                    #   (AVX2 data), off as the committed run was made (README, "Shape walls")
+  shape_walls:                      # rollouts keep object points off the shapes' walls (a cube kept in its
+    FluidPour: false                #   container, water in its cup); rollouts only; the validation rollouts
+    FluidCubeShake: false           #   gain on FluidPour and FluidCubeShake, not on GranularPush; off everywhere
+    GranularPush: false             #   as the committed run was made (README, "Shape walls")
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)

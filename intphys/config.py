@@ -769,11 +769,12 @@ class DynamicsParams:
     / ``domain_max``: the table top and walls the simulator holds its particles in), as
     the known shapes bound them; without it a point the network pushes through the table
     falls for ever. Rollouts only: training is unchanged."""
-    shape_walls: bool
-    """Rollouts keep the object points off the known shapes' walls (their boxes, at each
-    frame's pose): a point that would cross a wall stays at its face, a rigid object moves
-    by its largest correction (``intphys.dynamics.walls``). Off by default: measured on one
-    CPU's data only (README). Rollouts only: training is unchanged."""
+    shape_walls: dict[SceneName, bool]
+    """Per scene: rollouts keep the object points off the known shapes' walls (their boxes,
+    at each frame's pose): a point that would cross a wall stays at its face, a rigid object
+    moves by its largest correction (``intphys.dynamics.walls``). Per scene because the
+    validation rollouts disagree between scenes (README, "Shape walls"). Rollouts only:
+    training is unchanged."""
     base_motion: dict[SceneName, dict[ScaleName, Literal["none", "nearest_shape"]]]
     """What an object point's predicted displacement is added to: none (the network's
     displacement is the whole step, the paper's) or the known next displacement of the
@@ -816,6 +817,7 @@ class DynamicsParams:
                 got = self.shape_spacing[scale]
                 raise ConfigError(f"{key}.shape_spacing.{scale}: expected a number >= 0, got {got}")
         _require(self.rotation_augment, SCENES, f"{key}.rotation_augment")
+        _require(self.shape_walls, SCENES, f"{key}.shape_walls")
         # per scene and scale; the values of those without a check are checked by their type (the loader)
         for name, check in (("radius", _positive), ("spacing_d_min", _positive), ("centroid_weight", _non_negative),
                             ("frame_average", _positive), ("rollout_dtype", None), ("base_motion", None),

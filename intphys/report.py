@@ -290,6 +290,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
     based = ", ".join(s for s in SCENES if p.dynamics.base_motion[s][p.scale] != "none")
     meaned = ", ".join(s for s in SCENES if p.dynamics.spacing_reduction[s][p.scale] == "mean")
     low = ", ".join(s for s in SCENES if p.dynamics.rollout_dtype[s][p.scale] != "float32")
+    walled = ", ".join(s for s in SCENES if p.dynamics.shape_walls[s])
     cube_source = "the input views' masks' vote" if p.points.cube_labels == "masks" else "the field's label head"
     L = [
         "# Results",
@@ -319,7 +320,7 @@ def render_report(p: Params, t1: dict, roll: dict, abl: dict | None, wide: dict 
         f"{low or 'no scene'} (`dynamics.rollout_dtype`{auto_note(p, 'dynamics.rollout_dtype.')}; training in "
         f"float32); rollout points {'held inside' if p.dynamics.domain_clamp else 'not held inside'} the "
         f"simulation box (`dynamics.domain_clamp`)"
-        f"{'; kept off the walls of the shapes (`dynamics.shape_walls`)' if p.dynamics.shape_walls else ''}.",
+        f"{f'; kept off the walls of the shapes on {walled} (`dynamics.shape_walls`)' if walled else ''}.",
         "",
         "## Table 1: held-out-view reconstruction",
         "",

@@ -596,6 +596,15 @@ def test_shape_opacity_needs_every_scene(tmp_path):
         load_params(path)
 
 
+def test_shape_walls_need_every_scene(tmp_path):
+    path = write_params(tmp_path, delete_key("dynamics.shape_walls.GranularPush"))
+    with pytest.raises(ConfigError, match=re.escape("dynamics.shape_walls.GranularPush: missing")):
+        load_params(path)
+    path = write_params(tmp_path, set_key("dynamics.shape_walls", True))  # the bool before 2026-12-24
+    with pytest.raises(ConfigError, match=re.escape("dynamics.shape_walls: expected a mapping, got True")):
+        load_params(path)
+
+
 def test_zero_in_a_size_list(tmp_path):
     path = write_params(tmp_path, set_key("scenes.FluidPour.settings.Env2.container_size_xyz", [1.35, 0.0, 0.74]))
     expected = "scenes.FluidPour.settings.Env2.container_size_xyz: expected a number > 0, got 0.0"

@@ -235,10 +235,12 @@ def test_the_report_names_the_shape_walls_only_when_they_are_on():
     p = load_params(REPO / "params.yaml")
     perception, baselines, dynamics = _hand_made()
     t1, roll = table1(perception, baselines), rollout_table(dynamics, baselines)
-    off, on = (dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=w)) for w in (False, True))
+    walls = ({s: False for s in SCENES}, {"FluidPour": True, "FluidCubeShake": True, "GranularPush": False})
+    off, on = (dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=w)) for w in walls)
     md_off, md_on = (render_report(q, t1, roll, None, None, claims(t1, roll, None, None), {}, []) for q in (off, on))
     assert "simulation box (`dynamics.domain_clamp`)." in md_off and "shape_walls" not in md_off
-    assert "(`dynamics.domain_clamp`); kept off the walls of the shapes (`dynamics.shape_walls`)." in md_on
+    assert ("(`dynamics.domain_clamp`); kept off the walls of the shapes on FluidPour, FluidCubeShake "
+            "(`dynamics.shape_walls`).") in md_on
 
 
 def test_the_report_names_a_precision_this_machine_resolved_from_auto():

@@ -98,7 +98,7 @@ def step_settings(p: Params, scene: str, spacing_weight: float | None = None) ->
                         d.frame_average[scene][p.scale], d.base_motion[scene][p.scale],
                         d.rollout_dtype[scene][p.scale],
                         (tuple(sc.domain_min), tuple(sc.domain_max)) if d.domain_clamp else None,
-                        d.spacing_reduction[scene][p.scale] == "mean", d.shape_walls,
+                        d.spacing_reduction[scene][p.scale] == "mean", d.shape_walls[scene],
                         d.supervision == "particles" and d.particle_history[p.scale] == "tracked")  # fmt: skip
 
 

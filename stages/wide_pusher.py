@@ -13,6 +13,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -33,6 +34,12 @@ from intphys.runtime import tune_allocator  # noqa: E402
 from intphys.sim.run import init_taichi, make_solver, plan_trajectories, simulate_trajectory  # noqa: E402
 from intphys.sim.store import write_trajectory  # noqa: E402
 
+if TYPE_CHECKING:
+    import numpy as np
+    import zarr
+
+    from intphys.render.renderer import FrameRenderer
+
 log = logging.getLogger("wide_pusher")
 SCENE = "GranularPush"
 
@@ -48,7 +55,10 @@ def width_name(factor: float) -> str:
     return f"w{factor:g}"
 
 
-def render_store(path: Path, sim, ids: list[str], pw: Params, renderer, w2c, K, size: int) -> None:
+def render_store(
+    path: Path, sim: zarr.Group, ids: list[str], pw: Params, renderer: FrameRenderer, w2c: np.ndarray,
+    K: np.ndarray, size: int,
+) -> None:  # fmt: skip
     with atomic_store(path, SCENE, {"width": size, "height": size, "views": len(w2c), "scale": pw.scale,
                                     "dt": sim.attrs["dt"]}) as root:  # fmt: skip
         write_cameras(root, w2c, K)

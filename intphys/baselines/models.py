@@ -20,6 +20,8 @@ the baselines get the same kind of compute as ours.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -73,7 +75,7 @@ class LatentDynamics(nn.Module):
 class _LatentModel(nn.Module):
     """What both baselines share: the encoder, the cameras it was built for, the dynamics."""
 
-    def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
+    def __init__(self, channels: Sequence[int], latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
                  input_views: list[int], image_size: tuple[int, int],
                  compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
         super().__init__()
@@ -104,7 +106,7 @@ class NeRFDy(_LatentModel):
     signature of ``PixelNeRF.query`` (the cameras are unused), so the volume renderer,
     the held-out-view metrics and the grid extraction take either model."""
 
-    def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
+    def __init__(self, channels: Sequence[int], latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
                  input_views: list[int], image_size: tuple[int, int], width: int, blocks: int,
                  pe_frequencies: int, pe_scale: float, compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
         super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size, compute_dtype)
@@ -115,7 +117,10 @@ class NeRFDy(_LatentModel):
         self.head = nn.Linear(width, 4 + N_LABELS)
         self.background = nn.Parameter(torch.zeros(3))
 
-    def query(self, feats: torch.Tensor, world_to_camera, K, image_size, points: torch.Tensor):
+    def query(
+        self, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
+        points: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
         """latents ``feats`` (B, D), points (B, P, 3) -> colour (B, P, 3), density (B, P), label logits."""
         with self.autocast():
             h = self.lin_in(positional_encoding(points, self.pe_frequencies, self.pe_scale))
@@ -128,7 +133,7 @@ class NeRFDy(_LatentModel):
 class AutoEncoder(_LatentModel):
     """The GQN-like autoencoder: the latent and a queried camera -> that camera's image."""
 
-    def __init__(self, channels, latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
+    def __init__(self, channels: Sequence[int], latent: int, action: int, dyn_hidden: int, cameras: torch.Tensor,
                  input_views: list[int], image_size: tuple[int, int],
                  compute_dtype: torch.dtype = torch.float32) -> None:  # fmt: skip
         super().__init__(channels, latent, action, dyn_hidden, cameras, input_views, image_size, compute_dtype)

@@ -30,7 +30,7 @@ import zarr
 
 from intphys.baselines.models import AutoEncoder, NeRFDy, camera_code
 from intphys.config import Params
-from intphys.perception.data import FrameRef, FrameSource, make_batch
+from intphys.perception.data import Batch, FrameRef, FrameSource, make_batch
 from intphys.perception.train import (
     TrainingError,
     _plain,
@@ -212,7 +212,7 @@ class Trainer:
         return True
 
     # --- phase 1: the representation -----------------------------------------------
-    def recon_loss(self, refs: list[FrameRef], generator: torch.Generator | None, batch=None) -> dict:
+    def recon_loss(self, refs: list[FrameRef], generator: torch.Generator | None, batch: Batch | None = None) -> dict:
         if self.model_name == "ae":
             return image_loss(self.model, self.source, refs, self.targets, self.device)
         pp = self.params.perception

@@ -12,11 +12,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from intphys.config import PerceptionParams, PerceptionSizeParams
 
 QUERY_ELEMENTS = 1 << 21
 """Activations (views x points x width) of one slice of a query without autograd: 4 MB
@@ -290,7 +294,7 @@ CARVE_ABOVE = 0.02
 table is background in the masks."""
 
 
-def build_model(size, perception, scene: str) -> PixelNeRF:
+def build_model(size: PerceptionSizeParams, perception: PerceptionParams, scene: str) -> PixelNeRF:
     """The model of a ``PerceptionSizeParams`` and ``PerceptionParams`` for ``scene``."""
     return PixelNeRF(
         size.width, size.blocks, size.combine_block, perception.pe_frequencies, perception.pe_scale,

@@ -10,6 +10,7 @@ written as a loop, the reference a test compares with.
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 
 def pixel_rays(
@@ -85,7 +86,9 @@ def composite(
     return (w[..., None] * values).sum(-2), w, trans[..., -1]
 
 
-def composite_naive(sigma, values, t, far):
+def composite_naive(
+    sigma: torch.Tensor, values: torch.Tensor, t: torch.Tensor, far: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """``composite`` as an explicit loop over samples (reference)."""
     out = torch.zeros(values.shape[:-2] + values.shape[-1:], dtype=values.dtype)
     trans = torch.ones(sigma.shape[:-1], dtype=sigma.dtype)
@@ -102,7 +105,7 @@ def composite_naive(sigma, values, t, far):
 
 
 def render_rays(
-    model, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
+    model: nn.Module, feats: torch.Tensor, world_to_camera: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
     origins: torch.Tensor, dirs: torch.Tensor, bounds: torch.Tensor, samples: int,
     generator: torch.Generator | None, fine_samples: int = 0,
 ) -> dict[str, torch.Tensor]:  # fmt: skip

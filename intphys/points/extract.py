@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy import ndimage
+from torch import nn
 
 from intphys.labels import BACKGROUND, CUBE0, SHAPE
 from intphys.perception.model import class_to_label, project_points
@@ -95,7 +96,7 @@ def pixels_under(
 
 @torch.no_grad()
 def query_field(
-    model, feats: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
+    model: nn.Module, feats: torch.Tensor, w2c: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int],
     points: np.ndarray, chunk: int,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Density (N,) and contract label (N,) uint8 of the field at ``points`` (N, 3)."""
@@ -176,7 +177,8 @@ class ExtractSettings:
 
 
 def candidate_cells(
-    model, feats, w2c_t, K_t, image_size, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray, st: ExtractSettings
+    model: nn.Module, feats: torch.Tensor, w2c_t: torch.Tensor, K_t: torch.Tensor, image_size: tuple[int, int],
+    w2c: np.ndarray, K: np.ndarray, masks: np.ndarray, st: ExtractSettings
 ) -> np.ndarray:  # fmt: skip
     """Integer indices (N, 3) of the cells the dense query needs: in the visual hull and
     (with a coarse pass) in or beside a dense block."""
@@ -200,8 +202,8 @@ def candidate_cells(
 
 
 def extract_frame(
-    model, feats: torch.Tensor, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray, image_size: tuple[int, int],
-    st: ExtractSettings,
+    model: nn.Module, feats: torch.Tensor, w2c: np.ndarray, K: np.ndarray, masks: np.ndarray,
+    image_size: tuple[int, int], st: ExtractSettings,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:  # fmt: skip
     """Points (P, 3) float32 and labels (P,) uint8 of one frame from the field conditioned
     on ``feats`` (its input views, cameras ``w2c`` (V, 4, 4) and ``K`` (V, 3, 3), masks

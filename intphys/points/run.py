@@ -4,6 +4,7 @@ distances of the extracted points to the simulator's particles (evaluation only)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,7 +42,7 @@ def extract_settings(p: Params, scene: str) -> ExtractSettings:
     )
 
 
-def load_perception(path, p: Params, scene: str, width: int, height: int) -> PixelNeRF:
+def load_perception(path: str | Path, p: Params, scene: str, width: int, height: int) -> PixelNeRF:
     """The trained field of a checkpoint, refused when it was trained under other params."""
     state = torch.load(path, map_location="cpu", weights_only=False)
     diff = config_diff(state["config"], training_config(p, scene, width, height))

@@ -9,8 +9,12 @@ row 0 at the top of the image. ``project`` and ``unproject`` are inverses.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from intphys.config import CameraRigParams
 
 Z_UP = (0.0, 0.0, 1.0)
 
@@ -81,7 +85,7 @@ def ring_of_cameras(
     return np.stack(out)
 
 
-def camera_rig(rig, views: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+def camera_rig(rig: CameraRigParams, views: int, size: int) -> tuple[np.ndarray, np.ndarray]:
     """(world_to_camera (V, 4, 4), intrinsics (V, 3, 3)) of a ``CameraRigParams`` at a
     square image ``size``, both float32 as the render store holds them."""
     w2c = ring_of_cameras(views, rig.radius, rig.heights, rig.target, rig.azimuth_offset_deg)

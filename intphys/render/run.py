@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -12,6 +13,9 @@ from intphys.config import Params
 from intphys.io.sim import MATERIAL_FLUID, MATERIAL_GRANULAR
 from intphys.render.cameras import camera_rig
 from intphys.render.colour_prior import colour_mask, iou_counts, prior_ranges
+
+if TYPE_CHECKING:
+    from intphys.render.renderer import FrameRenderer
 
 
 def scene_cameras(p: Params, scene: str) -> tuple[np.ndarray, np.ndarray, int]:
@@ -27,7 +31,7 @@ def set_rasteriser_threads(threads: int) -> None:
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
-def make_renderer(p: Params, scene: str):
+def make_renderer(p: Params, scene: str) -> FrameRenderer:
     from intphys.render.renderer import FrameRenderer
 
     w2c, K, size = scene_cameras(p, scene)
@@ -36,7 +40,7 @@ def make_renderer(p: Params, scene: str):
                          look.supersampling[scene])  # fmt: skip
 
 
-def render_trajectory(p: Params, scene: str, traj: dict, renderer) -> dict[str, np.ndarray]:
+def render_trajectory(p: Params, scene: str, traj: dict, renderer: FrameRenderer) -> dict[str, np.ndarray]:
     """rgb (F, V, H, W, 3), mask and segmentation (F, V, H, W) of one sim trajectory."""
     renderer.begin(traj)
     frames = len(traj["particles/position"])

@@ -152,9 +152,10 @@ render:
     granular_radius_spacings: 0.5
     sphere_subdivisions: 0          # 20-triangle grains: 4x fewer triangles than 1, same masks
     shape_opacity: {FluidPour: 0.3, FluidCubeShake: 1.0, GranularPush: 1.0}   # glass cups: the water inside them is seen
-    supersampling: {FluidPour: 1, FluidCubeShake: 1, GranularPush: 1}   # odd s: s x s samples per colour pixel (anti-
-                                    #   aliasing, as FleX's 8x multisampling), labels at the centre sample; 3 rebuilt on
-                                    #   every stage (with cube_vote_dilation 1): not the default (README, the renderer)
+    supersampling: {FluidPour: 1, FluidCubeShake: 1, GranularPush: 3}   # odd s: s x s samples per colour pixel (anti-
+                                    #   aliasing, as FleX's 8x multisampling), labels at the centre sample; GranularPush
+                                    #   3 since 2026-12-24 (its MSE target); 3 on FluidCubeShake costs a cube's points
+                                    #   and its rollout cells (README, the renderer)
   colour_prior:                     # OpenCV HSV (hue 0-179); a lower hue bound above the upper wraps
     fluid: {hue: [95, 125], saturation: [80, 255], value: [40, 255]}
     granular: {hue: [8, 21], saturation: [80, 255], value: [40, 255]}
@@ -279,9 +280,9 @@ dynamics:
   domain_clamp: true                # rollouts keep object points inside the simulation box (the table top and
                                     #   walls); rollouts only, training unchanged (README)
   shape_walls:                      # rollouts keep object points off the shapes' walls (a cube kept in its
-    FluidPour: false                #   container, water in its cup); rollouts only; the validation rollouts
-    FluidCubeShake: false           #   gain on FluidPour and FluidCubeShake, not on GranularPush; off everywhere
-    GranularPush: false             #   as the committed run was made (README, "Shape walls")
+    FluidPour: true                 #   container, water in its cup); rollouts only; the validation rollouts
+    FluidCubeShake: true            #   gain on FluidPour and FluidCubeShake, not on GranularPush (on since
+    GranularPush: false             #   2026-12-24; README, "Shape walls")
   base_motion:                      # none: the network predicts each object point's whole step (the paper's);
     FluidPour: {tiny: none, default: none, paper: none}      #   nearest_shape: it corrects the known step of the
     FluidCubeShake: {tiny: nearest_shape, default: nearest_shape, paper: none} #   shape point nearest it (README)

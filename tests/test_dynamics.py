@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from intphys.config import SCENES
 from intphys.dynamics import model as model_module
 from intphys.dynamics.data import (
     Episode,
@@ -544,9 +545,9 @@ def test_shape_walls_act_in_rollouts_only_and_load_with_the_episodes(params, tmp
     turned = rotate_episode(walled, rotation_z(0.5), 0.0)  # the walls turn with the episode
     np.testing.assert_allclose(turned.poses[:, 1, :3, 3], walled.poses[:, 1, :3, 3] @ rotation_z(0.5).T, atol=1e-6)
     p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
-    assert not any(p.dynamics.shape_walls.values())
-    walls = {"FluidPour": True, "FluidCubeShake": True, "GranularPush": False}
-    on = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=walls))
+    assert p.dynamics.shape_walls == {"FluidPour": True, "FluidCubeShake": True, "GranularPush": False}  # defaults
+    off = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=dict.fromkeys(SCENES, False)))
+    on, p = p, off
     assert step_settings(on, "FluidCubeShake").walls and not step_settings(p, "FluidCubeShake").walls
     assert not step_settings(on, "GranularPush").walls  # per scene
     tr = Trainer(on, "FluidPour", [ep], [ep], tmp_path / "c.pt")

@@ -83,9 +83,13 @@ def test_mask_is_the_colour_prior_of_rgb_alone(tiny_repo, renders):
 # --- masks against the renderer's truth ----------------------------------------------
 @pytest.mark.parametrize("scene", SCENES)
 def test_colour_prior_masks_match_the_true_segmentation(tiny_repo, renders, scene):
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    supersampled = load_params(tiny_repo / "params.yaml").render.appearance.supersampling[scene] > 1
     root = open_render(renders[scene], scene)
     inter: dict[int, int] = {}
     union: dict[int, int] = {}
+    wrong = at_edges = 0
     for tid in root["trajectories"].group_keys():
         g = root[f"trajectories/{tid}"]
         mask, seg = g["mask"][...], g["segmentation"][...]
@@ -94,9 +98,20 @@ def test_colour_prior_masks_match_the_true_segmentation(tiny_repo, renders, scen
                 continue
             inter[lab] = inter.get(lab, 0) + int(((mask == lab) & (seg == lab)).sum())
             union[lab] = union.get(lab, 0) + int(((mask == lab) | (seg == lab)).sum())
+        # the truth's label edges: pixels whose 3 x 3 neighbourhood holds two labels
+        edge = maximum_filter(seg, size=(1, 1, 3, 3)) != minimum_filter(seg, size=(1, 1, 3, 3))
+        wrong += int((mask != seg).sum())
+        at_edges += int(((mask != seg) & edge).sum())
     iou = {lab: inter[lab] / union[lab] for lab in union}
-    need = {L.FLUID: 0.9, L.GRANULAR: 0.85, L.SHAPE: 0.9}
     assert iou, "no labelled pixels"
+    if supersampled:
+        # an anti-aliased edge pixel blends two labels' colours while the truth keeps the
+        # centre sample's label, so the masks may differ there, and only there
+        assert wrong > 0 and at_edges / wrong >= 0.95, (wrong, at_edges)
+        need = dict.fromkeys(iou, 0.75)
+    else:
+        assert wrong == 0 or at_edges / wrong >= 0.95, (wrong, at_edges)
+        need = {L.FLUID: 0.9, L.GRANULAR: 0.85, L.SHAPE: 0.9}
     for lab, value in iou.items():
         assert value >= need.get(lab, 0.9), (L.label_name(lab), value)
     metrics = json.loads((tiny_repo / "metrics" / "render" / f"{scene}.json").read_text())

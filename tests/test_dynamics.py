@@ -544,15 +544,14 @@ def test_shape_walls_act_in_rollouts_only_and_load_with_the_episodes(params, tmp
     np.testing.assert_array_equal(rollout(model, ep, dataclasses.replace(ST, walls=True))[-1][0], free[-1][0])
     turned = rotate_episode(walled, rotation_z(0.5), 0.0)  # the walls turn with the episode
     np.testing.assert_allclose(turned.poses[:, 1, :3, 3], walled.poses[:, 1, :3, 3] @ rotation_z(0.5).T, atol=1e-6)
-    p = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
-    assert p.dynamics.shape_walls == {"FluidPour": True, "FluidCubeShake": True, "GranularPush": False}  # defaults
-    off = dataclasses.replace(p, dynamics=dataclasses.replace(p.dynamics, shape_walls=dict.fromkeys(SCENES, False)))
-    on, p = p, off
-    assert step_settings(on, "FluidCubeShake").walls and not step_settings(p, "FluidCubeShake").walls
+    on = small_params(params, epochs={s: 1 for s in ("FluidPour", "FluidCubeShake", "GranularPush")})
+    assert on.dynamics.shape_walls == {"FluidPour": True, "FluidCubeShake": True, "GranularPush": False}  # defaults
+    off = dataclasses.replace(on, dynamics=dataclasses.replace(on.dynamics, shape_walls=dict.fromkeys(SCENES, False)))
+    assert step_settings(on, "FluidCubeShake").walls and not step_settings(off, "FluidCubeShake").walls
     assert not step_settings(on, "GranularPush").walls  # per scene
     tr = Trainer(on, "FluidPour", [ep], [ep], tmp_path / "c.pt")
     assert not tr.st.walls
-    assert tr.config == Trainer(p, "FluidPour", [ep], [ep], tmp_path / "d.pt").config
+    assert tr.config == Trainer(off, "FluidPour", [ep], [ep], tmp_path / "d.pt").config
 
 
 # --- the rigid constraint -------------------------------------------------------------

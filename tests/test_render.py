@@ -100,8 +100,9 @@ def test_colour_prior_masks_match_the_true_segmentation(tiny_repo, renders, scen
             union[lab] = union.get(lab, 0) + int(((mask == lab) | (seg == lab)).sum())
         # the truth's label edges: pixels whose 3 x 3 neighbourhood holds two labels
         edge = maximum_filter(seg, size=(1, 1, 3, 3)) != minimum_filter(seg, size=(1, 1, 3, 3))
-        wrong += int((mask != seg).sum())
-        at_edges += int(((mask != seg) & edge).sum())
+        miss = mask != seg
+        wrong += int(miss.sum())
+        at_edges += int((miss & edge).sum())
     iou = {lab: inter[lab] / union[lab] for lab in union}
     assert iou, "no labelled pixels"
     if supersampled:
